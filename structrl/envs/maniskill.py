@@ -1,0 +1,273 @@
+"""ManiSkill adapter: make an env by task id, execute action chunks, seed reproducibly.
+
+One `ChunkedEnv` owns `num_envs` ManiSkill sub-environments (1 on the CPU backend, which
+supports one env per process; many on the GPU backend). Every array crossing this boundary is
+numpy with a leading env axis: observations [N, obs_dim], chunks [N, C, D].
+
+Seeding: every `reset` takes an explicit seed per sub-env. ManiSkill auto-resets without a seed
+draw from the process-wide torch RNG, so forked workers would replay the same initial states;
+we never rely on auto-reset and always pass seeds derived from (worker seed, episode index).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from structrl.envs.groups import FIXED_GRIPPER_SUFFIX, ActionGroups, action_groups
+
+# Tasks that need no downloaded assets and that we support and test, with the horizon used for
+# training and evaluation (motion-planned demos run 70-150 steps, longer than ManiSkill's
+# defaults, so the defaults would cut demonstrations short).
+TASK_HORIZONS: dict[str, int] = {
+    "PushCube-v1": 100,
+    "PickCube-v1": 150,
+    "StackCube-v1": 250,
+    "PegInsertionSide-v1": 300,
+    "PlugCharger-v1": 300,
+}
+DEFAULT_CONTROL_MODE = "pd_ee_delta_pose"
+# PlugCharger's motion-planned solution keeps the gripper closed on the charger throughout.
+FIXED_GRIPPER_COMMAND = -1.0
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What identifies an environment; validated before any simulator is created."""
+
+    task: str = "PushCube-v1"
+    control_mode: str = DEFAULT_CONTROL_MODE
+    obs_mode: str = "state"  # "state" or "rgb" (RGB camera + proprioceptive state)
+    num_envs: int = 1
+    backend: str = "auto"  # "auto" (GPU simulation when CUDA is present), "cpu" or "gpu"
+    max_episode_steps: int | None = None  # None: the task's horizon from TASK_HORIZONS
+    image_size: int = 64
+
+    def __post_init__(self) -> None:
+        if self.task not in TASK_HORIZONS:
+            raise ValueError(f"unknown task id {self.task!r}; supported: {sorted(TASK_HORIZONS)}")
+        action_groups(self.control_mode)  # raises for a mode without declared groups
+        if self.obs_mode not in ("state", "rgb"):
+            raise ValueError(f"obs_mode must be 'state' or 'rgb', got {self.obs_mode!r}")
+        if self.backend not in ("auto", "cpu", "gpu"):
+            raise ValueError(f"backend must be 'auto', 'cpu' or 'gpu', got {self.backend!r}")
+        if self.num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+
+    @property
+    def horizon(self) -> int:
+        return self.max_episode_steps or TASK_HORIZONS[self.task]
+
+    @property
+    def groups(self) -> ActionGroups:
+        return action_groups(self.control_mode)
+
+    @property
+    def base_control_mode(self) -> str:
+        return self.control_mode.removesuffix(FIXED_GRIPPER_SUFFIX)
+
+    def resolved_backend(self) -> str:
+        if self.backend != "auto":
+            return self.backend
+        import torch
+
+        return "gpu" if torch.cuda.is_available() else "cpu"
+
+
+@dataclass
+class ChunkResult:
+    """Outcome of executing one chunk in each sub-env ([N] arrays unless noted)."""
+
+    obs: dict[str, np.ndarray]  # observation after the last executed step
+    reward: np.ndarray  # summed over executed steps
+    terminated: np.ndarray
+    truncated: np.ndarray
+    success: np.ndarray  # success flag at the last executed step
+    success_once: np.ndarray  # success at any executed step of this chunk
+    steps: np.ndarray  # number of steps executed (< C after an early stop)
+    rewards: np.ndarray = field(repr=False)  # [N, C] per-step rewards, 0 after a stop
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.terminated | self.truncated
+
+
+def make_gym_env(spec: EnvSpec, *, render: bool = False, max_episode_steps: int | None = None):
+    """The raw ManiSkill gym env for `spec` (base control mode), and the backend it runs on.
+
+    Demonstration recording uses this too, so recorded observations match `ChunkedEnv`'s.
+    """
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+
+    backend = spec.resolved_backend()
+    if backend == "cpu" and spec.num_envs != 1:
+        raise ValueError("ManiSkill's CPU backend runs one env per process; use num_envs=1 or backend='gpu'")
+    kwargs = dict(
+        obs_mode="state" if spec.obs_mode == "state" else "rgb",
+        control_mode=spec.base_control_mode,
+        num_envs=spec.num_envs,
+        sim_backend="physx_cpu" if backend == "cpu" else "physx_cuda",
+        max_episode_steps=max_episode_steps or spec.horizon,
+        render_mode="rgb_array" if render else None,
+    )
+    if spec.obs_mode == "state" and not render:
+        kwargs["render_backend"] = "none"
+    if spec.obs_mode == "rgb":
+        kwargs["sensor_configs"] = dict(width=spec.image_size, height=spec.image_size)
+    env = gym.make(spec.task, **kwargs)
+    if spec.obs_mode == "rgb":
+        from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
+
+        env = FlattenRGBDObservationWrapper(env, rgb=True, depth=False, state=True)
+    return env, backend
+
+
+def _np(x) -> np.ndarray:
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x)
+
+
+class ChunkedEnv:
+    """A ManiSkill env stepped one C x D action chunk at a time."""
+
+    def __init__(self, spec: EnvSpec, *, render: bool = False) -> None:
+        self.spec = spec
+        env, backend = make_gym_env(spec, render=render)
+        self._env = env
+        self.backend = backend
+        self.groups = spec.groups
+        self.action_dim = self.groups.action_dim
+        self._fixed_gripper = spec.control_mode.endswith(FIXED_GRIPPER_SUFFIX)
+        low, high = env.action_space.low, env.action_space.high
+        low, high = np.asarray(low).reshape(-1, low.shape[-1])[0], np.asarray(high).reshape(-1, high.shape[-1])[0]
+        if self._fixed_gripper:
+            low, high = low[:-1], high[:-1]
+        if low.shape[0] != self.action_dim:
+            raise ValueError(
+                f"control mode {spec.control_mode!r} declares {self.action_dim} action dims but "
+                f"{spec.task} exposes {low.shape[0]}"
+            )
+        self.action_low = low.astype(np.float32)
+        self.action_high = high.astype(np.float32)
+        self._obs: dict[str, np.ndarray] | None = None
+
+    # -- observations --------------------------------------------------------------------
+    def _convert_obs(self, obs) -> dict[str, np.ndarray]:
+        n = self.spec.num_envs
+        if isinstance(obs, dict):
+            out = {"state": _np(obs["state"]).reshape(n, -1).astype(np.float32)}
+            out["rgb"] = _np(obs["rgb"]).reshape(n, *_np(obs["rgb"]).shape[-3:]).astype(np.uint8)
+            return out
+        return {"state": _np(obs).reshape(n, -1).astype(np.float32)}
+
+    @property
+    def obs_dim(self) -> int:
+        if self._obs is None:
+            raise RuntimeError("call reset() first")
+        return self._obs["state"].shape[-1]
+
+    # -- control -------------------------------------------------------------------------
+    def reset(self, seeds: list[int] | int) -> dict[str, np.ndarray]:
+        """Reset every sub-env with an explicit seed (one int per sub-env, or one for N=1)."""
+        seeds = [seeds] if isinstance(seeds, int) else list(seeds)
+        if len(seeds) != self.spec.num_envs:
+            raise ValueError(f"need {self.spec.num_envs} seeds, got {len(seeds)}")
+        obs, _ = self._env.reset(seed=seeds if len(seeds) > 1 else seeds[0])
+        self._obs = self._convert_obs(obs)
+        return self._obs
+
+    def _controller_action(self, action: np.ndarray) -> np.ndarray:
+        action = np.clip(action, self.action_low, self.action_high).astype(np.float32)
+        if self._fixed_gripper:
+            grip = np.full((*action.shape[:-1], 1), FIXED_GRIPPER_COMMAND, np.float32)
+            action = np.concatenate([action, grip], axis=-1)
+        return action
+
+    def step(self, action: np.ndarray):
+        """One env step with a [N, D] action (clipped to the action space)."""
+        act = self._controller_action(np.asarray(action, np.float32).reshape(self.spec.num_envs, -1))
+        obs, reward, terminated, truncated, info = self._env.step(act[0] if self.backend == "cpu" else act)
+        n = self.spec.num_envs
+        self._obs = self._convert_obs(obs)
+        success = _np(info.get("success", np.zeros(n, bool))).reshape(n).astype(bool)
+        return (
+            self._obs,
+            _np(reward).reshape(n).astype(np.float32),
+            _np(terminated).reshape(n).astype(bool),
+            _np(truncated).reshape(n).astype(bool),
+            success,
+        )
+
+    def step_chunk(self, chunk: np.ndarray) -> ChunkResult:
+        """Execute a [N, C, D] (or [C, D] for N=1) chunk; stop early on termination or truncation.
+
+        A sub-env that stops mid-chunk executes no further actions of that chunk; on the GPU
+        backend the others go on, and the stopped one's rewards are masked until reset.
+        """
+        n = self.spec.num_envs
+        chunk = np.asarray(chunk, np.float32)
+        if chunk.ndim == 2:
+            chunk = chunk[None]
+        if chunk.shape[0] != n or chunk.shape[2] != self.action_dim:
+            raise ValueError(f"chunk must be [{n}, C, {self.action_dim}], got {list(chunk.shape)}")
+        c = chunk.shape[1]
+        rewards = np.zeros((n, c), np.float32)
+        active = np.ones(n, bool)
+        terminated = np.zeros(n, bool)
+        truncated = np.zeros(n, bool)
+        success = np.zeros(n, bool)
+        success_once = np.zeros(n, bool)
+        steps = np.zeros(n, np.int64)
+        last_obs = {k: v.copy() for k, v in self._obs.items()} if n > 1 else None
+        for i in range(c):
+            obs, r, term, trunc, succ = self.step(chunk[:, i])
+            rewards[active, i] = r[active]
+            steps[active] += 1
+            success[active] = succ[active]
+            success_once |= succ & active
+            terminated |= term & active
+            truncated |= trunc & active
+            if last_obs is not None:
+                for k in obs:
+                    last_obs[k][active] = obs[k][active]
+            active &= ~(term | trunc)
+            if not active.any():
+                break
+        return ChunkResult(
+            obs=last_obs if last_obs is not None else obs,
+            reward=rewards.sum(1),
+            terminated=terminated,
+            truncated=truncated,
+            success=success,
+            success_once=success_once,
+            steps=steps,
+            rewards=rewards,
+        )
+
+    def render(self) -> np.ndarray:
+        """An RGB frame [H, W, 3] of sub-env 0 (needs render=True at construction)."""
+        frame = _np(self._env.render())
+        return frame.reshape(-1, *frame.shape[-3:])[0].astype(np.uint8)
+
+    def close(self) -> None:
+        self._env.close()
+
+    def __enter__(self) -> ChunkedEnv:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def episode_seeds(worker_seed: int, episode: int, num_envs: int = 1) -> list[int]:
+    """Seeds for episode `episode` of a worker: distinct across workers, episodes and sub-envs.
+
+    Uses numpy's SeedSequence so nearby worker seeds give unrelated streams.
+    """
+    ss = np.random.SeedSequence([worker_seed, episode])
+    return [int(s) for s in ss.generate_state(num_envs, dtype=np.uint32) % (2**31 - 1)]

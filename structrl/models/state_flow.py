@@ -1,0 +1,137 @@
+"""A small flow decoder: a transformer over the C chunk positions, conditioned on the
+observation context tokens and on the flow time t (adaptive layer-norm modulation)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from structrl.envs.groups import ActionGroups
+from structrl.models.base import FlowModel, Observation
+from structrl.models.vision import ImageEncoder
+
+
+@dataclass(frozen=True)
+class FlowModelConfig:
+    """Architecture of `TransformerFlow`; saved with every checkpoint."""
+
+    state_dim: int
+    action_dim: int
+    chunk_size: int = 5
+    width: int = 128
+    depth: int = 3
+    heads: int = 4
+    mlp_ratio: float = 2.0
+    use_rgb: bool = False
+    image_size: int = 64
+    groups: dict | None = None  # ActionGroups.to_dict(); None: all dims in "pos"
+
+    def __post_init__(self) -> None:
+        for name in ("state_dim", "action_dim", "chunk_size", "width", "depth", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"FlowModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.width % self.heads:
+            raise ValueError(f"width ({self.width}) must be divisible by heads ({self.heads})")
+
+    @property
+    def action_groups(self) -> ActionGroups:
+        if self.groups is None:
+            return ActionGroups(pos=tuple(range(self.action_dim)), rot=(), grip=())
+        return ActionGroups.from_dict(self.groups)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
+    """Sinusoidal features of t in [0, 1] (scaled by 1000 as in diffusion models): [B, dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = (t.float() * 1000.0)[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class _Block(nn.Module):
+    """Pre-norm transformer block whose norms are modulated by the time embedding (adaLN)."""
+
+    def __init__(self, width: int, heads: int, mlp_ratio: float) -> None:
+        super().__init__()
+        self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
+        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.norm2 = nn.LayerNorm(width, elementwise_affine=False)
+        hidden = int(width * mlp_ratio)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
+        self.mod = nn.Linear(width, 6 * width)
+        nn.init.zeros_(self.mod.weight)
+        nn.init.zeros_(self.mod.bias)
+
+    def forward(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
+        s1, b1, g1, s2, b2, g2 = self.mod(temb)[:, None].chunk(6, dim=-1)
+        y = self.norm1(x) * (1 + s1) + b1
+        x = x + (1 + g1) * self.attn(y, y, y, need_weights=False)[0]
+        y = self.norm2(x) * (1 + s2) + b2
+        return x + (1 + g2) * self.mlp(y)
+
+
+class TransformerFlow(FlowModel):
+    """Flow decoder over chunk positions. Sequence = [context tokens; C action tokens]."""
+
+    def __init__(self, config: FlowModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        w = config.width
+        self.chunk_size = config.chunk_size
+        self.action_dim = config.action_dim
+        self.hidden_dim = w
+        self.context_dim = w
+        self.action_groups = config.action_groups
+        if self.action_groups.action_dim != config.action_dim:
+            raise ValueError(
+                f"action groups cover {self.action_groups.action_dim} dims, model has {config.action_dim}"
+            )
+        self.state_proj = nn.Sequential(nn.Linear(config.state_dim, w), nn.GELU(), nn.Linear(w, w))
+        self.image_encoder = ImageEncoder(w, config.image_size) if config.use_rgb else None
+        self.action_in = nn.Linear(config.action_dim, w)
+        self.pos_emb = nn.Parameter(torch.zeros(1, config.chunk_size, w))
+        nn.init.normal_(self.pos_emb, std=0.02)
+        self.time_mlp = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w))
+        self.blocks = nn.ModuleList(_Block(w, config.heads, config.mlp_ratio) for _ in range(config.depth))
+        self.norm_out = nn.LayerNorm(w)
+        self.action_out = nn.Linear(w, config.action_dim)
+
+    def encode(self, obs: Observation) -> torch.Tensor:
+        if obs.state is None:
+            raise ValueError("TransformerFlow needs obs.state")
+        tokens = [self.state_proj(obs.state.float())[:, None]]
+        if self.image_encoder is not None:
+            if obs.rgb is None:
+                raise ValueError("this model was built with use_rgb=True and needs obs.rgb")
+            tokens.append(self.image_encoder(obs.rgb)[:, None])
+        return torch.cat(tokens, dim=1)
+
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        b, c, _ = x_t.shape
+        temb = self.time_mlp(timestep_embedding(t.expand(b) if t.ndim == 0 else t, self.hidden_dim))
+        x = torch.cat([ctx, self.action_in(x_t) + self.pos_emb[:, :c]], dim=1)
+        for block in self.blocks:
+            x = block(x, temb)
+        h = self.norm_out(x[:, -c:])
+        return self.action_out(h), h
+
+
+def build_model(config: FlowModelConfig) -> TransformerFlow:
+    return TransformerFlow(config)
+
+
+def model_config_for(obs: Observation, action_groups: ActionGroups, **overrides) -> FlowModelConfig:
+    """A config sized for `obs` and the action groups, with optional architecture overrides."""
+    return FlowModelConfig(
+        state_dim=obs.state.shape[-1],
+        action_dim=action_groups.action_dim,
+        groups=action_groups.to_dict(),
+        use_rgb=obs.rgb is not None,
+        **overrides,
+    )
