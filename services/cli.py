@@ -1,0 +1,214 @@
+"""The `structrl` command: the composition root that wires config to objects.
+
+Subcommands: demos, sft, eval, quickstart. Each validates its arguments before any work
+starts and reports progress on the terminal; results go to files whose paths it prints.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+from structrl.data.demos import DemoConfig
+from structrl.envs.maniskill import TASK_HORIZONS
+from structrl.sft import ModelSize, SFTConfig
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, dynamic_ncols=True, file=sys.stderr)
+
+
+def default_demo_dir(task: str, control_mode: str, num: int, seed: int) -> Path:
+    return Path("data/demos") / task / f"{control_mode}-n{num}-seed{seed}"
+
+
+# ---------------------------------------------------------------------------- demos
+@dataclass(frozen=True)
+class DemosCmd:
+    """Generate successful demonstrations from ManiSkill's motion-planning solutions."""
+
+    task: str = "PushCube-v1"
+    n: int = 10
+    seed: int = 0
+    control_mode: str = "pd_ee_delta_pose"
+    workers: int = 1
+    out: str | None = None  # default: data/demos/<task>/<mode>-n<N>-seed<S>
+
+
+def run_demos(cmd: DemosCmd) -> Path:
+    from structrl.data.demos import generate_demos
+
+    cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode, workers=cmd.workers)
+    out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed)
+    bar = _progress(cmd.n, f"demos {cmd.task}")
+
+    def on_progress(ok: int, attempts: int) -> None:
+        bar.n = ok
+        bar.set_postfix(attempts=attempts, success_rate=f"{ok / attempts:.2f}")
+        bar.refresh()
+
+    try:
+        path = generate_demos(cfg, out, on_progress=on_progress)
+    finally:
+        bar.close()
+    manifest = json.loads((path / "manifest.json").read_text())
+    print(f"wrote {manifest['num_demos']} demos ({manifest['demos_per_second']:.2f}/s, "
+          f"lengths {min(manifest['lengths'])}-{max(manifest['lengths'])}) to {path}")
+    return path
+
+
+# ---------------------------------------------------------------------------- sft
+def run_sft(cfg: SFTConfig) -> Path:
+    from structrl.sft import train_sft
+
+    bar = _progress(cfg.steps, "sft")
+    started = False
+
+    def on_step(p) -> None:
+        nonlocal started
+        if not started:
+            bar.n = p.step - 1
+            started = True
+        bar.update(1)
+        if p.step % 20 == 0:
+            bar.set_postfix(loss=f"{p.loss:.4f}", lr=f"{p.lr:.1e}")
+
+    try:
+        path = train_sft(cfg, on_step=on_step)
+    finally:
+        bar.close()
+    print(f"checkpoint: {path}")
+    return path
+
+
+# ---------------------------------------------------------------------------- eval
+@dataclass(frozen=True)
+class EvalCmd:
+    """Evaluate a checkpoint's deterministic policy on N fixed seeds."""
+
+    checkpoint: str
+    episodes: int = 50
+    seed: int = 100_000  # evaluation seeds are seed, seed+1, ... (disjoint from demo seeds)
+    videos: int = 0
+    out: str | None = None  # JSON report path; default: <checkpoint>/eval.json
+    max_episode_steps: int | None = None
+    device: str = "cpu"
+
+
+def run_eval(cmd: EvalCmd) -> dict:
+    from structrl.checkpoint import load_checkpoint
+    from structrl.envs.maniskill import EnvSpec
+    from structrl.evaluation import evaluate
+    from structrl.policy import FlowPolicy
+
+    ckpt = load_checkpoint(cmd.checkpoint)
+    policy = FlowPolicy.from_checkpoint(ckpt, device=cmd.device)
+    spec = EnvSpec(task=policy.config.task, control_mode=policy.config.control_mode,
+                   max_episode_steps=cmd.max_episode_steps, backend="cpu")
+    out = Path(cmd.out) if cmd.out else Path(ckpt.path) / "eval.json"
+    bar = _progress(cmd.episodes, f"eval {spec.task}")
+    wins = 0
+
+    def on_episode(r) -> None:
+        nonlocal wins
+        wins += r.success_at_end
+        bar.update(1)
+        bar.set_postfix(success=f"{wins / bar.n:.2f}")
+
+    try:
+        report = evaluate(
+            lambda obs, gen: policy.act(obs, generator=gen), spec,
+            [cmd.seed + i for i in range(cmd.episodes)],
+            video_dir=out.parent / "videos", num_videos=cmd.videos, on_episode=on_episode,
+        )
+    finally:
+        bar.close()
+    result = report.to_dict()
+    result["checkpoint"] = str(ckpt.path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"{spec.task}: success at end {report.success_at_end:.1%}, success once {report.success_once:.1%} "
+          f"over {report.num_episodes} episodes ({report.env_steps_per_second:.0f} env steps/s); report: {out}")
+    for v in report.videos:
+        print(f"video: {v}")
+    return result
+
+
+# ---------------------------------------------------------------------------- quickstart
+@dataclass(frozen=True)
+class QuickstartCmd:
+    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation."""
+
+    task: str = "PushCube-v1"
+    demos: int = 10
+    sft_steps: int = 2000
+    eval_episodes: int = 50
+    videos: int = 2
+    workers: int = 2
+    out: str = "runs/quickstart"
+    model: ModelSize = field(default_factory=ModelSize)
+
+
+def run_quickstart(cmd: QuickstartCmd) -> dict:
+    if cmd.task not in TASK_HORIZONS:
+        raise SystemExit(f"unknown task {cmd.task!r}; supported: {sorted(TASK_HORIZONS)}")
+    t0 = time.perf_counter()
+    out = Path(cmd.out)
+    demo_dir = default_demo_dir(cmd.task, "pd_ee_delta_pose", cmd.demos, 0)
+    if not (demo_dir / "manifest.json").exists():
+        run_demos(DemosCmd(task=cmd.task, n=cmd.demos, workers=cmd.workers, out=str(demo_dir)))
+    else:
+        print(f"reusing demos in {demo_dir}")
+    ckpt = run_sft(SFTConfig(demos=str(demo_dir), out_dir=str(out / "sft" / cmd.task), steps=cmd.sft_steps,
+                             checkpoint_every=max(1, cmd.sft_steps // 2), model=cmd.model))
+    report = run_eval(EvalCmd(checkpoint=str(ckpt), episodes=cmd.eval_episodes, videos=cmd.videos,
+                              out=str(out / "eval" / f"{cmd.task}.json")))
+    print(f"quickstart finished in {time.perf_counter() - t0:.0f} s")
+    return report
+
+
+COMMANDS = {
+    "demos": (DemosCmd, run_demos),
+    "sft": (SFTConfig, run_sft),
+    "eval": (EvalCmd, run_eval),
+    "quickstart": (QuickstartCmd, run_quickstart),
+}
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        names = ", ".join(COMMANDS)
+        if argv and argv[0] not in ("-h", "--help"):
+            import difflib
+
+            close = difflib.get_close_matches(argv[0], COMMANDS, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            print(f"structrl: unknown command {argv[0]!r}{hint}; commands: {names}", file=sys.stderr)
+            raise SystemExit(2)
+        print(f"usage: structrl {{{names}}} [--help] [options]")
+        for name, (cls, _) in COMMANDS.items():
+            print(f"  {name:12s} {(cls.__doc__ or '').strip().splitlines()[0] if cls.__doc__ else ''}")
+        return
+    cls, fn = COMMANDS[argv[0]]
+    try:
+        cfg = tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}")
+    except ValueError as e:  # __post_init__ validation
+        print(f"structrl {argv[0]}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    fn(cfg)
+
+
+if __name__ == "__main__":
+    main()
+
+
+__all__ = ["main"]

@@ -1,0 +1,218 @@
+"""One checkpoint format: safetensors weights + JSON config + normalisation statistics.
+
+A checkpoint is a directory, written atomically:
+  model.safetensors      model weights
+  config.json            {"format": 1, "model": FlowModelConfig, "policy": {...}, "step": k, "extra": {...}}
+  stats.json             NormStats
+  train_state.safetensors + train_state.json   optional: optimiser tensors / scalars, RNG state
+Nothing here is pickled: optimiser state is flattened into tensors and JSON scalars.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from structrl.data.io import atomic_dir
+from structrl.data.normalize import NormStats
+from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, malformed, or does not match the model it is loaded into."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """How the model is used as a policy: the task it was trained for and T."""
+
+    task: str
+    control_mode: str
+    denoise_steps: int = 4
+    obs_mode: str = "state"
+
+    def __post_init__(self) -> None:
+        if self.denoise_steps < 1:
+            raise ValueError(f"denoise_steps must be >= 1, got {self.denoise_steps}")
+
+
+@dataclass
+class Checkpoint:
+    model_config: FlowModelConfig
+    policy: PolicyConfig
+    stats: NormStats
+    weights: dict[str, torch.Tensor]
+    step: int = 0
+    extra: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    def build_model(self) -> TransformerFlow:
+        model = TransformerFlow(self.model_config)
+        load_weights_strict(model, self.weights, source=str(self.path))
+        return model
+
+
+def load_weights_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor], *, source: str = "") -> None:
+    """Load weights, naming every missing, unexpected or mis-shaped tensor on mismatch."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(weights))
+    unexpected = sorted(set(weights) - set(own))
+    shapes = [f"{k}: checkpoint {list(weights[k].shape)} vs model {list(own[k].shape)}"
+              for k in sorted(set(own) & set(weights)) if weights[k].shape != own[k].shape]
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"missing {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+        if unexpected:
+            parts.append(f"unexpected {unexpected[:5]}{' ...' if len(unexpected) > 5 else ''}")
+        if shapes:
+            parts.append("shape mismatch " + "; ".join(shapes[:5]))
+        raise CheckpointError(f"checkpoint {source} does not match the model: " + ", ".join(parts))
+    model.load_state_dict(weights)
+
+
+def flatten_state(state: dict, prefix: str = "") -> tuple[dict[str, torch.Tensor], dict]:
+    """Split a nested state dict into tensors (for safetensors) and JSON-able values."""
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict = {}
+    for key, value in state.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, torch.Tensor):
+            tensors[name] = value.detach().cpu().contiguous()
+        elif isinstance(value, dict):
+            t, s = flatten_state(value, prefix=f"{name}/")
+            tensors.update(t)
+            scalars[str(key)] = s
+        else:
+            scalars[str(key)] = value
+    return tensors, scalars
+
+
+def unflatten_state(tensors: dict[str, torch.Tensor], scalars: dict, prefix: str = "") -> dict:
+    out: dict = {}
+    for key, value in scalars.items():
+        out[key] = unflatten_state(tensors, value, prefix=f"{prefix}{key}/") if isinstance(value, dict) else value
+    for name, t in tensors.items():
+        if not name.startswith(prefix):
+            continue
+        rest = name[len(prefix):]
+        if "/" not in rest:
+            out[rest] = t
+    return out
+
+
+def optimizer_state_to_files(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    sd = optimizer.state_dict()
+    tensors, scalars = flatten_state({"state": {str(k): v for k, v in sd["state"].items()}})
+    scalars["param_groups"] = sd["param_groups"]
+    return tensors, scalars
+
+
+def optimizer_state_from_files(tensors: dict[str, torch.Tensor], scalars: dict) -> dict:
+    state = unflatten_state(tensors, {"state": scalars.get("state", {})})["state"]
+    return {"state": {int(k): v for k, v in state.items()}, "param_groups": scalars["param_groups"]}
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    model: TransformerFlow,
+    policy: PolicyConfig,
+    stats: NormStats,
+    step: int,
+    extra: dict | None = None,
+    train_tensors: dict[str, torch.Tensor] | None = None,
+    train_scalars: dict | None = None,
+    extra_weights: dict[str, torch.Tensor] | None = None,
+) -> Path:
+    """Write a checkpoint directory atomically. `extra_weights` (e.g. a value or noise head)
+    are stored beside the model in model.safetensors under their own prefixes."""
+    path = Path(path)
+    weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    for k, v in (extra_weights or {}).items():
+        weights[k] = v.detach().cpu().contiguous()
+    with atomic_dir(path) as tmp:
+        save_file(weights, str(tmp / "model.safetensors"))
+        config = {
+            "format": FORMAT_VERSION,
+            "model": model.config.to_dict(),
+            "policy": policy.__dict__,
+            "step": int(step),
+            "extra": extra or {},
+        }
+        (tmp / "config.json").write_text(json.dumps(config, indent=2))
+        stats.save(tmp / "stats.json")
+        if train_tensors is not None or train_scalars is not None:
+            save_file(train_tensors or {}, str(tmp / "train_state.safetensors"))
+            (tmp / "train_state.json").write_text(json.dumps(train_scalars or {}))
+    return path
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    path = Path(path)
+    if path.is_file() and path.name == "latest":
+        path = path.parent / path.read_text().strip()
+    if not path.is_dir():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    for name in ("model.safetensors", "config.json", "stats.json"):
+        if not (path / name).exists():
+            raise CheckpointError(f"checkpoint {path} lacks {name}")
+    try:
+        config = json.loads((path / "config.json").read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path / 'config.json'} is not valid JSON: {e}") from None
+    if config.get("format") != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {path} has format {config.get('format')!r}, expected {FORMAT_VERSION}")
+    try:
+        model_config = FlowModelConfig(**config["model"])
+        policy = PolicyConfig(**config["policy"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"checkpoint {path} has an invalid config: {e}") from None
+    try:
+        weights = load_file(str(path / "model.safetensors"))
+    except Exception as e:  # safetensors raises its own error types for corrupt files
+        raise CheckpointError(f"{path / 'model.safetensors'} cannot be read: {e}") from None
+    return Checkpoint(
+        model_config=model_config,
+        policy=policy,
+        stats=NormStats.load(path / "stats.json"),
+        weights=weights,
+        step=int(config.get("step", 0)),
+        extra=config.get("extra", {}),
+        path=path,
+    )
+
+
+def load_train_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict] | None:
+    path = Path(path)
+    if not (path / "train_state.safetensors").exists():
+        return None
+    return load_file(str(path / "train_state.safetensors")), json.loads((path / "train_state.json").read_text())
+
+
+def checkpoint_name(step: int) -> str:
+    return f"step_{step:08d}"
+
+
+def mark_latest(checkpoint_dir: Path) -> None:
+    """Point <parent>/latest at a completed checkpoint (written after the checkpoint itself)."""
+    latest = checkpoint_dir.parent / "latest"
+    tmp = latest.with_name(".latest.tmp")
+    tmp.write_text(checkpoint_dir.name)
+    tmp.replace(latest)
+
+
+def find_latest(checkpoints: str | Path) -> Path | None:
+    checkpoints = Path(checkpoints)
+    latest = checkpoints / "latest"
+    if latest.exists():
+        target = checkpoints / latest.read_text().strip()
+        if target.is_dir():
+            return target
+    return None

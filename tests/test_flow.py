@@ -1,0 +1,108 @@
+"""The Euler ODE and the flow-matching loss against closed forms and hand computations."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from structrl.envs.groups import ActionGroups
+from structrl.flow import euler_integrate, euler_sample, flow_matching_loss, flow_times
+from structrl.models import FlowModel, FlowModelConfig, Observation, TransformerFlow
+
+
+class AnalyticField(FlowModel):
+    """A velocity field given by a function of (x, t); ctx is ignored."""
+
+    def __init__(self, fn, chunk_size=4, action_dim=3):
+        super().__init__()
+        self.fn = fn
+        self.chunk_size, self.action_dim = chunk_size, action_dim
+        self.hidden_dim = self.context_dim = 2
+        self.action_groups = ActionGroups(pos=tuple(range(action_dim)), rot=(), grip=())
+
+    def encode(self, obs):
+        return torch.zeros(obs.batch_size, 1, 2)
+
+    def velocity(self, x_t, t, ctx):
+        return self.fn(x_t, t), torch.zeros(*x_t.shape[:2], 2)
+
+
+def test_flow_times():
+    assert flow_times(4) == [1.0, 0.75, 0.5, 0.25, 0.0]
+    with pytest.raises(ValueError, match="denoising steps"):
+        flow_times(0)
+
+
+@pytest.mark.parametrize("steps", [1, 2, 5, 10])
+def test_straight_line_field_is_integrated_exactly(steps):
+    # v = (x - c) / t is the optimal-transport flow to the point c: x_t = c + t (x1 - c).
+    # Euler is exact on straight lines, so every intermediate state is on the line.
+    c = torch.tensor([0.3, -1.2, 2.0])
+    model = AnalyticField(lambda x, t: (x - c) / t.view(-1, 1, 1))
+    x1 = torch.randn(6, 4, 3, generator=torch.Generator().manual_seed(0))
+    trace = euler_sample(model, model.encode(Observation(state=torch.zeros(6, 1))), steps, x1=x1)
+    for x, t in zip(trace.states, trace.times, strict=True):
+        torch.testing.assert_close(x, c + t * (x1 - c), rtol=1e-5, atol=1e-5)
+    assert trace.steps == steps and len(trace.states) == steps + 1
+
+
+def test_linear_field_matches_discrete_and_continuous_solutions():
+    # v = a x: the backward Euler recursion gives x0 = x1 (1 - a/T)^T exactly, and the ODE
+    # dx/dt = a x integrated from t=1 to 0 gives x1 exp(-a); the gap shrinks like 1/T.
+    a = 0.7
+    model = AnalyticField(lambda x, t: a * x)
+    x1 = torch.randn(3, 4, 3, dtype=torch.float64)
+    errors = []
+    for steps in (2, 4, 8, 16, 32):
+        x0 = euler_integrate(model, None, x1, steps).x0
+        torch.testing.assert_close(x0, x1 * (1 - a / steps) ** steps)
+        errors.append((x0 - x1 * math.exp(-a)).abs().max().item())
+    ratios = [e0 / e1 for e0, e1 in zip(errors[:-1], errors[1:], strict=True)]
+    assert all(1.95 < r < 2.3 for r in ratios), ratios  # first-order convergence
+
+
+def test_replay_from_a_stored_state_reproduces_the_tail():
+    model = TransformerFlow(FlowModelConfig(state_dim=5, action_dim=3, chunk_size=4, width=32, depth=1, heads=2))
+    ctx = model.encode(Observation(state=torch.randn(2, 5)))
+    gen = torch.Generator().manual_seed(1)
+    full = euler_sample(model, ctx, 5, generator=gen)
+    for n in (1, 2, 5):
+        tail = euler_integrate(model, ctx, full.states[5 - n], 5, start_step=5 - n)
+        torch.testing.assert_close(tail.x0, full.x0)
+        torch.testing.assert_close(tail.hidden, full.hidden)
+    assert full.hidden.shape == (2, 4, 32)
+
+
+def test_sampler_is_deterministic_given_x1():
+    model = TransformerFlow(FlowModelConfig(state_dim=5, action_dim=3, chunk_size=4, width=32, depth=1, heads=2))
+    ctx = model.encode(Observation(state=torch.randn(2, 5)))
+    a = euler_sample(model, ctx, 4, generator=torch.Generator().manual_seed(3)).x0
+    b = euler_sample(model, ctx, 4, generator=torch.Generator().manual_seed(3)).x0
+    c = euler_sample(model, ctx, 4, generator=torch.Generator().manual_seed(4)).x0
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.allclose(a, c)
+
+
+def test_flow_matching_loss_hand_computed():
+    # v(x, t) = 2 x. One sample, C=2, D=1: x0 = [1, 3], x1 = [0, 1], t = 0.5.
+    # x_t = 0.5 x1 + 0.5 x0 = [0.5, 2]; v = [1, 4]; target x1 - x0 = [-1, -2];
+    # squared errors [4, 36]; mean = 20. With position 1 padded: 4.
+    model = AnalyticField(lambda x, t: 2 * x, chunk_size=2, action_dim=1)
+    x0 = torch.tensor([[[1.0], [3.0]]])
+    x1 = torch.tensor([[[0.0], [1.0]]])
+    t = torch.tensor([0.5])
+    ctx = model.encode(Observation(state=torch.zeros(1, 1)))
+    assert flow_matching_loss(model, ctx, x0, x1=x1, t=t).item() == pytest.approx(20.0)
+    mask = torch.tensor([[False, True]])
+    assert flow_matching_loss(model, ctx, x0, x1=x1, t=t, mask=mask).item() == pytest.approx(4.0)
+
+
+def test_flow_matching_loss_is_zero_for_the_true_field():
+    # For a single target x0 = c the conditional velocity x1 - x0 equals (x_t - c) / t.
+    c = torch.tensor([0.5, -0.5])
+    model = AnalyticField(lambda x, t: (x - c) / t.view(-1, 1, 1), chunk_size=3, action_dim=2)
+    x1 = torch.randn(8, 3, 2)
+    loss = flow_matching_loss(model, None, c.expand(8, 3, 2), x1=x1, t=torch.rand(8) * 0.9 + 0.1)
+    assert loss.abs().max().item() < 1e-10
