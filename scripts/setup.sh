@@ -53,6 +53,9 @@ system_packages() {
   DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq redis-server libegl1 libgl1 >/dev/null
 }
 
+# This machine's pip config lists local package folders that pip warns about per package.
+pip_install() { "$VENV/bin/python" -m pip install -q "$@" 2> >(grep -v "^WARNING: Location" >&2); }
+
 python_env() {
   local stamp="$VENV/.structrl-stamp" want
   want=$(cat "$ROOT/pyproject.toml" "$0" | sha256sum | cut -c1-16)
@@ -60,13 +63,13 @@ python_env() {
     return 0
   fi
   [ -x "$VENV/bin/python" ] || { log "creating $VENV"; "$PYTHON" -m venv "$VENV"; }
-  "$VENV/bin/python" -m pip install -q --upgrade pip setuptools wheel
+  pip_install --upgrade pip setuptools wheel
   if ! "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
     log "installing $TORCH_SPEC"
-    "$VENV/bin/python" -m pip install -q "$TORCH_SPEC"
+    pip_install "$TORCH_SPEC"
   fi
   log "installing the project (editable, with dev extras)"
-  "$VENV/bin/python" -m pip install -q -e "$ROOT[dev]"
+  pip_install -e "$ROOT[dev]"
   echo "$want" > "$stamp"
 }
 

@@ -7,11 +7,11 @@ starts and reports progress on the terminal; results go to files whose paths it 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
 
 import tyro
 
@@ -60,8 +60,10 @@ def run_demos(cmd: DemosCmd) -> Path:
     finally:
         bar.close()
     manifest = json.loads((path / "manifest.json").read_text())
-    print(f"wrote {manifest['num_demos']} demos ({manifest['demos_per_second']:.2f}/s, "
-          f"lengths {min(manifest['lengths'])}-{max(manifest['lengths'])}) to {path}")
+    print(
+        f"wrote {manifest['num_demos']} demos ({manifest['demos_per_second']:.2f}/s, "
+        f"lengths {min(manifest['lengths'])}-{max(manifest['lengths'])}) to {path}"
+    )
     return path
 
 
@@ -111,8 +113,12 @@ def run_eval(cmd: EvalCmd) -> dict:
 
     ckpt = load_checkpoint(cmd.checkpoint)
     policy = FlowPolicy.from_checkpoint(ckpt, device=cmd.device)
-    spec = EnvSpec(task=policy.config.task, control_mode=policy.config.control_mode,
-                   max_episode_steps=cmd.max_episode_steps, backend="cpu")
+    spec = EnvSpec(
+        task=policy.config.task,
+        control_mode=policy.config.control_mode,
+        max_episode_steps=cmd.max_episode_steps,
+        backend="cpu",
+    )
     out = Path(cmd.out) if cmd.out else Path(ckpt.path) / "eval.json"
     bar = _progress(cmd.episodes, f"eval {spec.task}")
     wins = 0
@@ -125,9 +131,12 @@ def run_eval(cmd: EvalCmd) -> dict:
 
     try:
         report = evaluate(
-            lambda obs, gen: policy.act(obs, generator=gen), spec,
+            lambda obs, gen: policy.act(obs, generator=gen),
+            spec,
             [cmd.seed + i for i in range(cmd.episodes)],
-            video_dir=out.parent / "videos", num_videos=cmd.videos, on_episode=on_episode,
+            video_dir=out.parent / "videos",
+            num_videos=cmd.videos,
+            on_episode=on_episode,
         )
     finally:
         bar.close()
@@ -135,8 +144,10 @@ def run_eval(cmd: EvalCmd) -> dict:
     result["checkpoint"] = str(ckpt.path)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
-    print(f"{spec.task}: success at end {report.success_at_end:.1%}, success once {report.success_once:.1%} "
-          f"over {report.num_episodes} episodes ({report.env_steps_per_second:.0f} env steps/s); report: {out}")
+    print(
+        f"{spec.task}: success at end {report.success_at_end:.1%}, success once {report.success_once:.1%} "
+        f"over {report.num_episodes} episodes ({report.env_steps_per_second:.0f} env steps/s); report: {out}"
+    )
     for v in report.videos:
         print(f"video: {v}")
     return result
@@ -167,10 +178,23 @@ def run_quickstart(cmd: QuickstartCmd) -> dict:
         run_demos(DemosCmd(task=cmd.task, n=cmd.demos, workers=cmd.workers, out=str(demo_dir)))
     else:
         print(f"reusing demos in {demo_dir}")
-    ckpt = run_sft(SFTConfig(demos=str(demo_dir), out_dir=str(out / "sft" / cmd.task), steps=cmd.sft_steps,
-                             checkpoint_every=max(1, cmd.sft_steps // 2), model=cmd.model))
-    report = run_eval(EvalCmd(checkpoint=str(ckpt), episodes=cmd.eval_episodes, videos=cmd.videos,
-                              out=str(out / "eval" / f"{cmd.task}.json")))
+    ckpt = run_sft(
+        SFTConfig(
+            demos=str(demo_dir),
+            out_dir=str(out / "sft" / cmd.task),
+            steps=cmd.sft_steps,
+            checkpoint_every=max(1, cmd.sft_steps // 2),
+            model=cmd.model,
+        )
+    )
+    report = run_eval(
+        EvalCmd(
+            checkpoint=str(ckpt),
+            episodes=cmd.eval_episodes,
+            videos=cmd.videos,
+            out=str(out / "eval" / f"{cmd.task}.json"),
+        )
+    )
     print(f"quickstart finished in {time.perf_counter() - t0:.0f} s")
     return report
 
@@ -200,11 +224,14 @@ def main(argv: list[str] | None = None) -> None:
         return
     cls, fn = COMMANDS[argv[0]]
     try:
-        cfg = tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}")
-    except ValueError as e:  # __post_init__ validation
-        print(f"structrl {argv[0]}: {e}", file=sys.stderr)
+        fn(tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}"))
+    except ValueError as e:
+        # Configs validate in __post_init__ and inputs (demos, checkpoints) are checked when
+        # they are opened, before any work: report the message, not a traceback.
+        if os.environ.get("STRUCTRL_DEBUG"):
+            raise
+        print(f"structrl {argv[0]}: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-    fn(cfg)
 
 
 if __name__ == "__main__":

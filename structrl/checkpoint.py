@@ -63,8 +63,11 @@ def load_weights_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor]
     own = model.state_dict()
     missing = sorted(set(own) - set(weights))
     unexpected = sorted(set(weights) - set(own))
-    shapes = [f"{k}: checkpoint {list(weights[k].shape)} vs model {list(own[k].shape)}"
-              for k in sorted(set(own) & set(weights)) if weights[k].shape != own[k].shape]
+    shapes = [
+        f"{k}: checkpoint {list(weights[k].shape)} vs model {list(own[k].shape)}"
+        for k in sorted(set(own) & set(weights))
+        if weights[k].shape != own[k].shape
+    ]
     if missing or unexpected or shapes:
         parts = []
         if missing:
@@ -101,7 +104,7 @@ def unflatten_state(tensors: dict[str, torch.Tensor], scalars: dict, prefix: str
     for name, t in tensors.items():
         if not name.startswith(prefix):
             continue
-        rest = name[len(prefix):]
+        rest = name[len(prefix) :]
         if "/" not in rest:
             out[rest] = t
     return out

@@ -75,7 +75,11 @@ def euler_integrate(
 
 
 def sample_noise(
-    batch: int, chunk_size: int, action_dim: int, *, generator: torch.Generator | None = None,
+    batch: int,
+    chunk_size: int,
+    action_dim: int,
+    *,
+    generator: torch.Generator | None = None,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
     """x1 ~ N(0, I) of shape [B, C, D]."""
@@ -83,7 +87,11 @@ def sample_noise(
 
 
 def euler_sample(
-    model: FlowModel, ctx: torch.Tensor, steps: int, *, x1: torch.Tensor | None = None,
+    model: FlowModel,
+    ctx: torch.Tensor,
+    steps: int,
+    *,
+    x1: torch.Tensor | None = None,
     generator: torch.Generator | None = None,
 ) -> FlowTrace:
     """The deterministic ODE from x1 (drawn when not given) to the clean chunk."""

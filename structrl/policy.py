@@ -6,7 +6,7 @@ wrap the same pieces and add action-space or in-chain noise.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ class FlowPolicy:
     model: FlowModel
     stats: NormStats
     config: PolicyConfig
-    device: torch.device = torch.device("cpu")
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
 
     @classmethod
     def from_checkpoint(cls, path_or_ckpt, *, device: str | torch.device = "cpu") -> FlowPolicy:

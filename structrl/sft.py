@@ -103,8 +103,13 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     pad = torch.from_numpy(batch.pad_mask)
 
     model_cfg = FlowModelConfig(
-        state_dim=obs.shape[-1], action_dim=chunks.shape[-1], chunk_size=cfg.chunk_size,
-        width=cfg.model.width, depth=cfg.model.depth, heads=cfg.model.heads, groups=groups.to_dict(),
+        state_dim=obs.shape[-1],
+        action_dim=chunks.shape[-1],
+        chunk_size=cfg.chunk_size,
+        width=cfg.model.width,
+        depth=cfg.model.depth,
+        heads=cfg.model.heads,
+        groups=groups.to_dict(),
     )
     policy_cfg = PolicyConfig(task=demos.task, control_mode=demos.control_mode, denoise_steps=cfg.denoise_steps)
     torch.manual_seed(cfg.seed)
@@ -118,8 +123,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         ckpt = load_checkpoint(latest)
         if ckpt.model_config != model_cfg:
             raise CheckpointError(
-                f"cannot resume from {latest}: its model config {ckpt.model_config} differs from "
-                f"this run's {model_cfg}"
+                f"cannot resume from {latest}: its model config {ckpt.model_config} differs from this run's {model_cfg}"
             )
         load_weights_strict(model, ckpt.weights, source=str(latest))
         state = load_train_state(latest)
@@ -140,9 +144,13 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         tensors["rng/generator"] = generator.get_state()
         path = save_checkpoint(
             cfg.checkpoint_dir / checkpoint_name(at),
-            model=model, policy=policy_cfg, stats=demos.stats, step=at,
+            model=model,
+            policy=policy_cfg,
+            stats=demos.stats,
+            step=at,
             extra={"sft": _jsonable(asdict(cfg)), "num_demos": len(demos.trajectories), "num_pairs": len(obs)},
-            train_tensors=tensors, train_scalars={"optimizer": opt_s},
+            train_tensors=tensors,
+            train_scalars={"optimizer": opt_s},
         )
         mark_latest(path)
         return path
@@ -165,7 +173,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         optimizer.step()
         step += 1
         if on_step is not None:
-            on_step(SFTProgress(step=step, loss=float(loss), lr=optimizer.param_groups[0]["lr"]))
+            on_step(SFTProgress(step=step, loss=loss.item(), lr=optimizer.param_groups[0]["lr"]))
         if step % cfg.checkpoint_every == 0 or step == cfg.steps:
             last = save(step)
     return last if last is not None else find_latest(cfg.checkpoint_dir)

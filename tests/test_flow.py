@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -59,7 +60,7 @@ def test_linear_field_matches_discrete_and_continuous_solutions():
         x0 = euler_integrate(model, None, x1, steps).x0
         torch.testing.assert_close(x0, x1 * (1 - a / steps) ** steps)
         errors.append((x0 - x1 * math.exp(-a)).abs().max().item())
-    ratios = [e0 / e1 for e0, e1 in zip(errors[:-1], errors[1:], strict=True)]
+    ratios = [e0 / e1 for e0, e1 in itertools.pairwise(errors)]
     assert all(1.95 < r < 2.3 for r in ratios), ratios  # first-order convergence
 
 

@@ -66,9 +66,7 @@ CONTROL_MODE_GROUPS: dict[str, ActionGroups] = {
 # A 6-D mode with the gripper held fixed (the paper's plug-charger-in): the 7-D controller
 # action is formed by appending a constant gripper command, see `FixedGripper` in maniskill.py.
 FIXED_GRIPPER_SUFFIX = "+fixed_gripper"
-CONTROL_MODE_GROUPS["pd_ee_delta_pose" + FIXED_GRIPPER_SUFFIX] = ActionGroups(
-    pos=(0, 1, 2), rot=(3, 4, 5), grip=()
-)
+CONTROL_MODE_GROUPS["pd_ee_delta_pose" + FIXED_GRIPPER_SUFFIX] = ActionGroups(pos=(0, 1, 2), rot=(3, 4, 5), grip=())
 
 
 def action_groups(control_mode: str) -> ActionGroups:
@@ -77,6 +75,5 @@ def action_groups(control_mode: str) -> ActionGroups:
         return CONTROL_MODE_GROUPS[control_mode]
     except KeyError:
         raise ValueError(
-            f"control mode {control_mode!r} has no declared action groups; "
-            f"declared: {sorted(CONTROL_MODE_GROUPS)}"
+            f"control mode {control_mode!r} has no declared action groups; declared: {sorted(CONTROL_MODE_GROUPS)}"
         ) from None

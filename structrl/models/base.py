@@ -55,9 +55,7 @@ class FlowModel(nn.Module, abc.ABC):
         """Context tokens [B, K, context_dim] for the observation."""
 
     @abc.abstractmethod
-    def velocity(
-        self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(v [B,C,D], h [B,C,hidden_dim]) at noised chunk x_t and flow time t [B]."""
 
     def pooled(self, ctx: torch.Tensor) -> torch.Tensor:

@@ -89,9 +89,7 @@ class TransformerFlow(FlowModel):
         self.context_dim = w
         self.action_groups = config.action_groups
         if self.action_groups.action_dim != config.action_dim:
-            raise ValueError(
-                f"action groups cover {self.action_groups.action_dim} dims, model has {config.action_dim}"
-            )
+            raise ValueError(f"action groups cover {self.action_groups.action_dim} dims, model has {config.action_dim}")
         self.state_proj = nn.Sequential(nn.Linear(config.state_dim, w), nn.GELU(), nn.Linear(w, w))
         self.image_encoder = ImageEncoder(w, config.image_size) if config.use_rgb else None
         self.action_in = nn.Linear(config.action_dim, w)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 from torch import nn
 
@@ -14,7 +16,7 @@ class ImageEncoder(nn.Module):
         self.image_size = image_size
         chans = (3, 32, 64, 128, 128)
         layers: list[nn.Module] = []
-        for cin, cout in zip(chans[:-1], chans[1:], strict=True):
+        for cin, cout in itertools.pairwise(chans):
             layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(8, cout), nn.GELU()]
         self.conv = nn.Sequential(*layers)
         self.proj = nn.Linear(chans[-1], width)
