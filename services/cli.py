@@ -153,6 +153,47 @@ def run_eval(cmd: EvalCmd) -> dict:
     return result
 
 
+# ---------------------------------------------------------------------------- dilution
+@dataclass(frozen=True)
+class DilutionCmd:
+    """The structured-noise dilution study on an SFT checkpoint (paper Tables A2/A3)."""
+
+    checkpoint: str
+    num_obs: int = 16
+    num_samples: int = 256
+    sigmas: tuple[float, ...] = (0.2, 0.5)
+    rhos: tuple[float, ...] = (0.0, 0.3, 0.7, 0.95)
+    inchain_step: int | None = None  # Euler index of the in-chain injection; default T // 2
+    estimator: str = "fluctuation"  # or "sequence" (per-sequence sample ACF)
+    seed: int = 0
+    out: str | None = None  # directory; default: <checkpoint>/dilution
+
+
+def run_dilution_cmd(cmd: DilutionCmd) -> dict:
+    from structrl.checkpoint import load_checkpoint
+    from structrl.dilution import DilutionConfig, collect_observations, format_tables, plot, run_dilution
+    from structrl.envs.maniskill import EnvSpec
+    from structrl.policy import FlowPolicy
+
+    cfg = DilutionConfig(num_samples=cmd.num_samples, num_obs=cmd.num_obs, sigmas=cmd.sigmas, rhos=cmd.rhos,
+                         inchain_step=cmd.inchain_step, estimator=cmd.estimator, seed=cmd.seed)  # fmt: skip
+    ckpt = load_checkpoint(cmd.checkpoint)
+    policy = FlowPolicy.from_checkpoint(ckpt)
+    spec = EnvSpec(task=policy.config.task, control_mode=policy.config.control_mode, backend="cpu")
+    obs = collect_observations(policy, spec, cfg.num_obs, seed=100_000 + cmd.seed)
+    results = run_dilution(policy.model, policy.observation(obs), policy.config.denoise_steps, cfg)
+    results["checkpoint"] = str(ckpt.path)
+    results["task"] = spec.task
+    out = Path(cmd.out) if cmd.out else Path(ckpt.path) / "dilution"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "dilution.json").write_text(json.dumps(results, indent=2))
+    plot(results, out / "dilution.png")
+    print(f"{spec.task}, checkpoint {ckpt.path}")
+    print(format_tables(results))
+    print(f"results: {out / 'dilution.json'}; figure: {out / 'dilution.png'}")
+    return results
+
+
 # ---------------------------------------------------------------------------- quickstart
 @dataclass(frozen=True)
 class QuickstartCmd:
@@ -203,6 +244,7 @@ COMMANDS = {
     "demos": (DemosCmd, run_demos),
     "sft": (SFTConfig, run_sft),
     "eval": (EvalCmd, run_eval),
+    "dilution": (DilutionCmd, run_dilution_cmd),
     "quickstart": (QuickstartCmd, run_quickstart),
 }
 

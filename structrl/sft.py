@@ -58,6 +58,7 @@ class SFTConfig:
     checkpoint_every: int = 1000
     seed: int = 0
     max_demos: int | None = None  # use only the first N demos (few-shot)
+    action_norm: str = "none"  # "none": controller units in [-1, 1]; "zscore": demo mean/std
     resume: bool = True
 
     def __post_init__(self) -> None:
@@ -66,6 +67,8 @@ class SFTConfig:
                 raise ValueError(f"SFTConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"SFTConfig.lr must be > 0, got {self.lr}")
+        if self.action_norm not in ("none", "zscore"):
+            raise ValueError(f"SFTConfig.action_norm must be 'none' or 'zscore', got {self.action_norm!r}")
         if self.max_demos is not None and self.max_demos < 1:
             raise ValueError(f"SFTConfig.max_demos must be >= 1, got {self.max_demos}")
 
@@ -97,6 +100,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     from structrl.envs.groups import action_groups
 
     groups = action_groups(demos.control_mode)
+    demos.stats = demos.stats.with_action_norm(cfg.action_norm)
     batch = make_chunk_batch(demos, cfg.chunk_size)
     obs = torch.from_numpy(batch.obs)
     chunks = torch.from_numpy(batch.chunks)
