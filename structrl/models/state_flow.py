@@ -8,6 +8,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from structrl.envs.groups import ActionGroups
 from structrl.models.base import FlowModel, Observation
@@ -50,28 +51,36 @@ def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10_000.0) 
     """Sinusoidal features of t in [0, 1] (scaled by 1000 as in diffusion models): [B, dim]."""
     half = dim // 2
     freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
-    args = (t.float() * 1000.0)[:, None] * freqs[None]
+    args = (t.to(torch.float32) * 1000.0)[:, None] * freqs[None]
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
 
 class _Block(nn.Module):
-    """Pre-norm transformer block whose norms are modulated by the time embedding (adaLN)."""
+    """Pre-norm transformer block whose norms are modulated by the time embedding (adaLN).
+
+    Attention is written with one fused qkv projection and `scaled_dot_product_attention`: at
+    the batch sizes of acting (1-32) per-op overhead dominates, and this path has fewer ops than
+    `nn.MultiheadAttention`.
+    """
 
     def __init__(self, width: int, heads: int, mlp_ratio: float) -> None:
         super().__init__()
+        self.heads = heads
         self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
-        self.attn = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False)
         hidden = int(width * mlp_ratio)
-        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
-        self.mod = nn.Linear(width, 6 * width)
-        nn.init.zeros_(self.mod.weight)
-        nn.init.zeros_(self.mod.bias)
+        self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
 
-    def forward(self, x: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
-        s1, b1, g1, s2, b2, g2 = self.mod(temb)[:, None].chunk(6, dim=-1)
+    def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
+        """x [B, N, W]; mod [B, 1, 6W]: this block's shift/scale/gate from the time embedding."""
+        b, n, w = x.shape
+        s1, b1, g1, s2, b2, g2 = mod.chunk(6, dim=-1)
         y = self.norm1(x) * (1 + s1) + b1
-        x = x + (1 + g1) * self.attn(y, y, y, need_weights=False)[0]
+        q, k, v = self.qkv(y).view(b, n, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        att = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, w)
+        x = x + (1 + g1) * self.proj(att)
         y = self.norm2(x) * (1 + s2) + b2
         return x + (1 + g2) * self.mlp(y)
 
@@ -97,6 +106,11 @@ class TransformerFlow(FlowModel):
         nn.init.normal_(self.pos_emb, std=0.02)
         self.time_mlp = nn.Sequential(nn.Linear(w, w), nn.SiLU(), nn.Linear(w, w))
         self.blocks = nn.ModuleList(_Block(w, config.heads, config.mlp_ratio) for _ in range(config.depth))
+        # adaLN modulation of every block from one projection of the time embedding (zero-init:
+        # each block starts as a plain pre-norm block)
+        self.modulation = nn.Linear(w, 6 * w * config.depth)
+        nn.init.zeros_(self.modulation.weight)
+        nn.init.zeros_(self.modulation.bias)
         self.norm_out = nn.LayerNorm(w)
         self.action_out = nn.Linear(w, config.action_dim)
 
@@ -113,9 +127,10 @@ class TransformerFlow(FlowModel):
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, _ = x_t.shape
         temb = self.time_mlp(timestep_embedding(t.expand(b) if t.ndim == 0 else t, self.hidden_dim))
+        mods = self.modulation(temb)[:, None].chunk(len(self.blocks), dim=-1)
         x = torch.cat([ctx, self.action_in(x_t) + self.pos_emb[:, :c]], dim=1)
-        for block in self.blocks:
-            x = block(x, temb)
+        for block, mod in zip(self.blocks, mods, strict=True):
+            x = block(x, mod)
         h = self.norm_out(x[:, -c:])
         return self.action_out(h), h
 
