@@ -194,6 +194,37 @@ def run_dilution_cmd(cmd: DilutionCmd) -> dict:
     return results
 
 
+# ---------------------------------------------------------------------------- train / plot
+def run_train(cfg) -> dict:
+    """PPO fine-tuning of an SFT checkpoint on ManiSkill with Ray rollout actors and Redis."""
+    from services.train import train
+
+    summary = train(cfg)
+    print(f"finished {summary['run_id']}: {summary['env_steps']} env steps, final eval success "
+          f"{summary['final_eval_success']:.2f}; run directory {summary['run_dir']}")  # fmt: skip
+    return summary
+
+
+@dataclass(frozen=True)
+class PlotCmd:
+    """Learning curves (success against env steps, mean and spread over seeds) of runs in one PNG."""
+
+    runs: tuple[str, ...]  # run directories (runs/train/<run_id>)
+    out: str = "runs/plots/learning_curves.png"
+    title: str = ""
+
+
+def run_plot(cmd: PlotCmd) -> dict:
+    from services.plot import plot_runs
+
+    summary = plot_runs([Path(r) for r in cmd.runs], Path(cmd.out), title=cmd.title)
+    for m, s in summary.items():
+        print(f"{m:22s} seeds {s['seeds']}  final success mean {s['final_mean']:.2f} "
+              f"[{s['final_min']:.2f}, {s['final_max']:.2f}]")  # fmt: skip
+    print(f"plot: {cmd.out}")
+    return summary
+
+
 # ---------------------------------------------------------------------------- quickstart
 @dataclass(frozen=True)
 class QuickstartCmd:
@@ -245,6 +276,8 @@ COMMANDS = {
     "sft": (SFTConfig, run_sft),
     "eval": (EvalCmd, run_eval),
     "dilution": (DilutionCmd, run_dilution_cmd),
+    "train": (None, run_train),
+    "plot": (PlotCmd, run_plot),
     "quickstart": (QuickstartCmd, run_quickstart),
 }
 
@@ -261,10 +294,15 @@ def main(argv: list[str] | None = None) -> None:
             print(f"structrl: unknown command {argv[0]!r}{hint}; commands: {names}", file=sys.stderr)
             raise SystemExit(2)
         print(f"usage: structrl {{{names}}} [--help] [options]")
-        for name, (cls, _) in COMMANDS.items():
-            print(f"  {name:12s} {(cls.__doc__ or '').strip().splitlines()[0] if cls.__doc__ else ''}")
+        for name, (cls, fn) in COMMANDS.items():
+            doc = (cls or fn).__doc__ or ""
+            print(f"  {name:12s} {doc.strip().splitlines()[0] if doc.strip() else ''}")
         return
     cls, fn = COMMANDS[argv[0]]
+    if cls is None:  # configs whose import pulls in Ray and Redis are loaded on demand
+        from services.train import TrainConfig
+
+        cls = TrainConfig
     try:
         fn(tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}"))
     except ValueError as e:

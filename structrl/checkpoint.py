@@ -22,6 +22,8 @@ from structrl.data.normalize import NormStats
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 FORMAT_VERSION = 1
+# Tensor-name prefixes of an RL agent's parts stored beside the decoder (structrl.agent).
+EXTRA_PREFIXES = ("scheme.", "value.")
 
 
 class CheckpointError(ValueError):
@@ -53,8 +55,10 @@ class Checkpoint:
     path: Path | None = None
 
     def build_model(self) -> TransformerFlow:
+        """The flow decoder; tensors of an agent's other parts (EXTRA_PREFIXES) are left out."""
         model = TransformerFlow(self.model_config)
-        load_weights_strict(model, self.weights, source=str(self.path))
+        decoder = {k: v for k, v in self.weights.items() if not k.startswith(EXTRA_PREFIXES)}
+        load_weights_strict(model, decoder, source=str(self.path))
         return model
 
 

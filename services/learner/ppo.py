@@ -1,0 +1,163 @@
+"""The PPO update on chunk-transition segments (no IO, no Ray): GAE with the current critic,
+then epochs of minibatch updates of the decoder (through the scheme's replayed log-prob), the
+value head and the noise parameters, each with its own learning rate."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from services.rollout.segments import SAMPLED_PREFIX
+from structrl.agent import Agent
+from structrl.algos.ppo import PPOLossConfig, gae, ppo_loss
+from structrl.exploration import Sampled
+from structrl.models.base import Observation
+from structrl.noise import RegularizerWeights, noise_regularizer
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    gamma: float = 0.99
+    lam: float = 0.95
+    clip: float = 0.2
+    value_clip: float | None = 0.2
+    value_coef: float = 0.5
+    epochs: int = 4
+    minibatch: int = 128
+    actor_lr: float = 3e-5
+    value_lr: float = 3e-4
+    noise_lr: float = 1e-4
+    max_grad_norm: float = 1.0
+    critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
+    target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
+    regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
+    use_regularizer: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "value_lr", "noise_lr"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PPOConfig.{name} must be >= 0")
+        if self.epochs < 1 or self.minibatch < 1:
+            raise ValueError("PPOConfig.epochs and minibatch must be >= 1")
+
+
+def _stack(segments: list[dict[str, np.ndarray]], key: str) -> torch.Tensor:
+    return torch.from_numpy(np.stack([s[key] for s in segments]))
+
+
+class PPOLearner:
+    def __init__(self, agent: Agent, config: PPOConfig, *, device: str | torch.device = "cpu", seed: int = 0) -> None:
+        self.agent = agent.to(device)
+        self.config = config
+        self.device = torch.device(device)
+        self.loss_config = PPOLossConfig(clip=config.clip, value_clip=config.value_clip, value_coef=config.value_coef)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": list(agent.model.parameters()), "lr": config.actor_lr, "name": "actor"},
+                {"params": list(agent.value.parameters()), "lr": config.value_lr, "name": "value"},
+                {"params": list(agent.scheme.parameters()), "lr": config.noise_lr, "name": "noise"},
+            ],
+            eps=1e-6,
+        )
+        self.generator = torch.Generator().manual_seed(seed)
+        self.updates = 0
+
+    def _sampled(self, segments, idx_shape) -> Sampled:
+        fields = {k[len(SAMPLED_PREFIX) :] for k in segments[0] if k.startswith(SAMPLED_PREFIX)}
+        flat = {f: _stack(segments, SAMPLED_PREFIX + f).flatten(0, 1).to(self.device) for f in fields}
+        return Sampled(**flat)
+
+    def _values(self, obs: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            ctx = self.agent.model.encode(Observation(state=obs.to(self.device)))
+            return self.agent.value(self.agent.model.pooled(ctx))
+
+    def update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
+        """One PPO update on N segments of T chunks each; returns averaged diagnostics."""
+        cfg = self.config
+        obs = _stack(segments, "obs").float()  # [N, T+1, S]
+        n, t1, _ = obs.shape
+        t_len = t1 - 1
+        values = self._values(obs.flatten(0, 1)).view(n, t1).cpu()
+        final_values = self._values(_stack(segments, "final_obs").flatten(0, 1)).view(n, t_len).cpu()
+        rewards = _stack(segments, "reward").float()
+        adv, ret = gae(
+            rewards, values, _stack(segments, "done"), gamma=cfg.gamma, lam=cfg.lam,
+            truncated=_stack(segments, "truncated"), bootstrap=final_values,
+        )  # fmt: skip
+        sampled = self._sampled(segments, (n, t_len))
+        flat_obs = obs[:, :-1].flatten(0, 1).to(self.device)
+        flat_adv, flat_ret = adv.flatten().to(self.device), ret.flatten().to(self.device)
+        old_values = values[:, :-1].flatten().to(self.device)
+        total = n * t_len
+        actor_on = self.updates >= cfg.critic_warmup_updates
+        sums: dict[str, float] = {}
+        count = 0
+        stop = False
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total, generator=self.generator)
+            for start in range(0, total, cfg.minibatch):
+                idx = perm[start : start + cfg.minibatch].to(self.device)
+                ctx = self.agent.model.encode(Observation(state=flat_obs[idx]))
+                ev = self.agent.scheme.evaluate(self.agent.model, ctx, sampled.index(idx))
+                v = self.agent.value(self.agent.model.pooled(ctx))
+                out = ppo_loss(ev.log_prob, sampled.log_prob[idx], flat_adv[idx], v, old_values[idx], flat_ret[idx],
+                               self.loss_config, entropy=ev.entropy)  # fmt: skip
+                loss = out["loss"] if actor_on else self.loss_config.value_coef * out["loss_value"]
+                sigma = getattr(self.agent.scheme, "config", None)
+                if actor_on and cfg.use_regularizer and getattr(sigma, "noise", None) == "structured":
+                    reg = noise_regularizer(ev.sigma, sigma.structured.sigma_base, cfg.regularizer)
+                    loss = loss + reg["loss"]
+                    out = {**out, **{k: v for k, v in reg.items() if k != "loss"}}
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                out["grad_norm"] = grad_norm
+                out["sigma_mean"] = ev.sigma.mean()
+                for k, val in out.items():
+                    sums[k] = sums.get(k, 0.0) + float(val.detach())
+                count += 1
+                if actor_on and cfg.target_kl is not None and float(out["approx_kl"]) > cfg.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        self.updates += 1
+        stats = {k: v / count for k, v in sums.items()}
+        stats.update(
+            minibatches=count, transitions=total, actor_updated=float(actor_on), early_stop=float(stop),
+            advantage_mean=float(adv.mean()), return_mean=float(ret.mean()), reward_mean=float(rewards.mean()),
+            value_mean=float(values.mean()),
+        )  # fmt: skip
+        stats.update(self.sigma_by_group(sampled))
+        return stats
+
+    def sigma_by_group(self, sampled: Sampled) -> dict[str, float]:
+        """Mean rollout noise scale per action group (what the structured head chose)."""
+        groups = self.agent.model.action_groups
+        out = {}
+        for name in ("pos", "rot", "grip"):
+            dims = list(groups.indices(name))
+            if dims:
+                out[f"sigma_{name}"] = float(sampled.sigma[..., dims].mean())
+        return out
+
+    # -- state for checkpoints -------------------------------------------------------------
+    def train_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        from structrl.checkpoint import optimizer_state_to_files
+
+        tensors, scalars = optimizer_state_to_files(self.optimizer)
+        tensors = {f"opt/{k}": v for k, v in tensors.items()}
+        tensors["rng/generator"] = self.generator.get_state()
+        return tensors, {"optimizer": scalars, "updates": self.updates}
+
+    def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+        from structrl.checkpoint import optimizer_state_from_files
+
+        opt = {k.removeprefix("opt/"): v for k, v in tensors.items() if k.startswith("opt/")}
+        self.optimizer.load_state_dict(optimizer_state_from_files(opt, scalars["optimizer"]))
+        self.generator.set_state(tensors["rng/generator"])
+        self.updates = int(scalars.get("updates", 0))

@@ -1,0 +1,103 @@
+"""Prometheus metrics shared by the services. Each process builds its own `CollectorRegistry`
+(no module-level registry) and serves it on a port of its choosing."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+
+def serve(registry: CollectorRegistry, *, host: str = "127.0.0.1", port: int = 0) -> int:
+    """Serve `registry` over HTTP; returns the bound port (a free one when port=0)."""
+    server, _ = start_http_server(port, addr=host, registry=registry)
+    return server.server_port
+
+
+@dataclass
+class RolloutMetrics:
+    registry: CollectorRegistry
+    env_steps: Counter
+    episodes: Counter
+    successes: Counter
+    segments: Counter
+    policy_version: Gauge
+    steps_per_second: Gauge
+    segment_seconds: Histogram
+
+    @classmethod
+    def create(cls, worker: str) -> RolloutMetrics:
+        r = CollectorRegistry()
+        labels = {"worker": worker}
+        return cls(
+            registry=r,
+            env_steps=Counter("structrl_rollout_env_steps", "Env steps executed", ["worker"], registry=r).labels(
+                **labels
+            ),
+            episodes=Counter("structrl_rollout_episodes", "Episodes finished", ["worker"], registry=r).labels(**labels),
+            successes=Counter("structrl_rollout_successes", "Successful episodes", ["worker"], registry=r).labels(
+                **labels
+            ),
+            segments=Counter("structrl_rollout_segments", "Segments pushed", ["worker"], registry=r).labels(**labels),
+            policy_version=Gauge(
+                "structrl_rollout_policy_version", "Policy version acting", ["worker"], registry=r
+            ).labels(**labels),
+            steps_per_second=Gauge(
+                "structrl_rollout_env_steps_per_second", "Env steps/s of the last segment", ["worker"], registry=r
+            ).labels(**labels),
+            segment_seconds=Histogram(
+                "structrl_rollout_segment_seconds", "Time to collect a segment", ["worker"], registry=r
+            ).labels(**labels),
+        )
+
+
+LEARNER_GAUGES = (
+    "loss",
+    "loss_policy",
+    "loss_value",
+    "approx_kl",
+    "clip_fraction",
+    "entropy",
+    "grad_norm",
+    "sigma_pos",
+    "sigma_rot",
+    "sigma_grip",
+    "return_mean",
+    "value_mean",
+)
+
+
+@dataclass
+class LearnerMetrics:
+    registry: CollectorRegistry
+    updates: Counter
+    policy_version: Gauge
+    queue_depth: Gauge
+    stale_dropped: Gauge
+    staleness: Gauge
+    update_seconds: Histogram
+    env_steps: Counter
+    success_rate: Gauge
+    eval_success: Gauge
+    stats: dict[str, Gauge]
+
+    @classmethod
+    def create(cls) -> LearnerMetrics:
+        r = CollectorRegistry()
+        return cls(
+            registry=r,
+            updates=Counter("structrl_learner_updates", "PPO updates", registry=r),
+            policy_version=Gauge("structrl_learner_policy_version", "Newest published policy version", registry=r),
+            queue_depth=Gauge("structrl_rollout_queue_depth", "Segments waiting in the rollout queue", registry=r),
+            stale_dropped=Gauge("structrl_rollout_stale_dropped", "Segments dropped as too stale", registry=r),
+            staleness=Gauge("structrl_learner_batch_staleness", "Mean version lag of consumed segments", registry=r),
+            update_seconds=Histogram("structrl_learner_update_seconds", "Time of one PPO update", registry=r),
+            env_steps=Counter("structrl_learner_env_steps", "Env steps consumed by the learner", registry=r),
+            success_rate=Gauge(
+                "structrl_train_success_rate", "Success rate of episodes in the last update", registry=r
+            ),
+            eval_success=Gauge(
+                "structrl_eval_success_rate", "Success at end on the fixed evaluation seeds", registry=r
+            ),
+            stats={k: Gauge(f"structrl_learner_{k}", f"PPO diagnostic {k}", registry=r) for k in LEARNER_GAUGES},
+        )

@@ -1,0 +1,1 @@
+"""Rollout workers: step ManiSkill with the newest policy weights, push chunk-transition segments."""

@@ -1,0 +1,100 @@
+"""A rollout worker process: ManiSkill env + the newest policy weights -> the rollout queue.
+
+`RolloutWorker` is a plain class; `services.train` runs it as a Ray actor (restarted by Ray when
+it dies). Each worker owns its env (one ManiSkill CPU process per worker, or a GPU-vectorised
+env), pulls weights whenever a newer version is published, and pushes segments tagged with the
+version that produced them.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from services.metrics import RolloutMetrics, serve
+from services.rollout.segments import SegmentCollector
+from services.store import RolloutQueue, RunRegistry, WeightStore, connect
+from structrl.agent import Agent, ExplorationSpec
+from structrl.envs.maniskill import ChunkedEnv, EnvSpec
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    checkpoint: str  # the SFT checkpoint the run starts from (architecture, normalisation)
+    env: EnvSpec
+    exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
+    segment_chunks: int = 32
+    max_staleness: int = 1
+    torch_threads: int = 1
+    metrics_port: int | None = 0  # None: no metrics endpoint; 0: a free port
+
+
+class RolloutWorker:
+    def __init__(self, cfg: WorkerConfig, *, redis_url: str, run_id: str, index: int, seed: int) -> None:
+        torch.set_num_threads(cfg.torch_threads)
+        self.cfg = cfg
+        self.run_id = run_id
+        self.name = f"worker-{index}"
+        self.client = connect(redis_url)
+        self.weights = WeightStore(self.client, run_id)
+        self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
+        self.registry = RunRegistry(self.client)
+        self.agent = Agent.from_checkpoint(cfg.checkpoint, cfg.exploration).eval()
+        self.version = -1
+        self.sync_weights()
+        # a restarted worker gets a fresh seed stream: replaying the dead one's episodes would
+        # duplicate data, so the restart count enters the seed
+        restarts = self.client.incr(f"structrl:{run_id}:worker:{index}:starts") - 1
+        self.collector = SegmentCollector(self.agent, ChunkedEnv(cfg.env), worker_seed=seed + 1000 * int(restarts))
+        self.metrics = RolloutMetrics.create(self.name)
+        self.metrics_port = None
+        if cfg.metrics_port is not None:
+            self.metrics_port = serve(self.metrics.registry, port=cfg.metrics_port)
+            self.client.hset(f"structrl:{run_id}:metrics_targets", self.name, f"127.0.0.1:{self.metrics_port}")
+
+    def sync_weights(self) -> bool:
+        latest = self.weights.latest_version()
+        if latest is None or latest <= self.version:
+            return False
+        version, tensors, _ = self.weights.load(latest)
+        self.agent.load_tensors(tensors)
+        self.version = version
+        return True
+
+    def collect_one(self) -> dict:
+        """Collect and push one segment; returns its summary."""
+        self.sync_weights()
+        t0 = time.perf_counter()
+        seg, stats, steps = self.collector.collect(self.cfg.segment_chunks)
+        dt = time.perf_counter() - t0
+        seg["env_steps"] = np.asarray(steps, np.int64)
+        seg["ep_return"] = np.asarray(stats.returns, np.float32)
+        seg["ep_success"] = np.asarray(stats.successes, bool)
+        seg["ep_length"] = np.asarray(stats.lengths, np.int64)
+        self.queue.push(seg, version=self.version, worker_id=self.name)
+        m = self.metrics
+        m.env_steps.inc(steps)
+        m.episodes.inc(len(stats.returns))
+        m.successes.inc(sum(stats.successes))
+        m.segments.inc()
+        m.policy_version.set(self.version)
+        m.steps_per_second.set(steps / dt)
+        m.segment_seconds.observe(dt)
+        return {"env_steps": steps, "seconds": dt, "version": self.version, "episodes": len(stats.returns)}
+
+    def run(self, max_segments: int | None = None) -> int:
+        """Collect until the run is no longer 'running' (or max_segments); returns segments pushed."""
+        pushed = 0
+        while max_segments is None or pushed < max_segments:
+            status = self.registry.get(self.run_id).get("status")
+            if status not in ("created", "running"):
+                break
+            self.collect_one()
+            pushed += 1
+        return pushed
+
+    def ping(self) -> dict:
+        return {"name": self.name, "version": self.version, "metrics_port": self.metrics_port}

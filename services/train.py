@@ -1,0 +1,356 @@
+"""`structrl train`: PPO fine-tuning of an SFT flow policy on ManiSkill with Ray and Redis.
+
+The composition root of a training run. It starts (or joins) Ray and Redis, creates the learner
+actor, the rollout actors and an evaluation actor, drives updates until the env-step budget is
+spent, evaluates on fixed seeds, checkpoints, writes TensorBoard logs and a JSON-lines history,
+and serves Prometheus metrics (learner and every rollout actor serve their own; their addresses
+are in Redis and in <run_dir>/prometheus_targets.json for file-based discovery).
+
+Locally (`ray.init()` on this machine, a redis-server it starts itself) or on a cluster
+(`RAY_ADDRESS`, `REDIS_URL`; `ray job submit -- structrl train ...`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import time
+from contextlib import ExitStack
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from services.learner.ppo import PPOConfig
+from services.learner.service import LearnerConfig, LearnerService
+from services.presets import TASKS, method
+from services.rollout.worker import RolloutWorker, WorkerConfig
+from services.store import RunRegistry, WeightStore, connect, local_redis_server
+from structrl.checkpoint import load_checkpoint
+from structrl.envs.maniskill import EnvSpec
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run. Methods: structrl, gaussian, flow_sde, flow_noise, flow_sde_structured,
+    structrl_rho_low; the task and its horizon come from the SFT checkpoint and the task presets."""
+
+    checkpoint: str  # SFT checkpoint to fine-tune
+    method: str = "structrl"
+    sigma: float | None = None  # base noise level; None: the method preset's
+    workers: int = 2
+    segment_chunks: int | None = None  # chunks per pushed segment; None: the task preset's
+    segments_per_update: int = 4
+    total_env_steps: int = 20_000
+    max_iterations: int | None = None
+    eval_every: int = 10  # iterations
+    eval_episodes: int = 20
+    eval_seed: int = 100_000
+    checkpoint_every: int = 10
+    max_episode_steps: int | None = None  # None: the task preset's
+    reward_mode: str | None = None  # None: the task preset's (sparse)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    max_staleness: int = 1
+    seed: int = 0
+    run_id: str | None = None  # default: <method>-<task>-s<seed>
+    out_dir: str = "runs/train"
+    redis_url: str | None = None  # default: $REDIS_URL, else a local redis-server
+    ray_address: str | None = None  # default: $RAY_ADDRESS, else a local Ray
+    torch_threads: int = 1
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        method(self.method, self.sigma)  # validates the method name
+        if self.workers < 1 or self.segments_per_update < 1 or self.total_env_steps < 1:
+            raise ValueError("workers, segments_per_update and total_env_steps must be >= 1")
+        if self.eval_every < 1 or self.checkpoint_every < 1:
+            raise ValueError("eval_every and checkpoint_every must be >= 1")
+
+
+@dataclass
+class Run:
+    """What a started run is made of (handles to actors, the store client)."""
+
+    config: TrainConfig
+    run_id: str
+    run_dir: Path
+    redis_url: str
+    learner: object
+    workers: list
+    worker_refs: list
+    evaluator: object
+    env: EnvSpec
+    restarts: int = 0
+
+
+class Evaluator:
+    """Evaluates a published policy version on fixed seeds (deterministic chunks)."""
+
+    def __init__(self, checkpoint: str, exploration, env: EnvSpec, *, redis_url: str, run_id: str, threads: int = 1):
+        import torch
+
+        from structrl.agent import Agent
+
+        torch.set_num_threads(threads)
+        self.agent = Agent.from_checkpoint(checkpoint, exploration).eval()
+        self.weights = WeightStore(connect(redis_url), run_id)
+        self.env = env
+
+    def evaluate(self, version: int, seeds: list[int]) -> dict:
+        from structrl.evaluation import evaluate
+
+        v, tensors, _ = self.weights.load(version)
+        self.agent.load_tensors(tensors)
+        report = evaluate(lambda obs, gen: self.agent.act(obs, generator=gen, explore=False)[0], self.env, seeds)
+        return {"version": v, "success_at_end": report.success_at_end, "success_once": report.success_once,
+                "mean_length": report.mean_length, "episodes": report.num_episodes}  # fmt: skip
+
+
+class Trainer:
+    """Drives one run; `run()` does everything, the parts are public for tests and tools."""
+
+    def __init__(self, cfg: TrainConfig, *, log=print) -> None:
+        self.cfg = cfg
+        self.log = log
+        ckpt = load_checkpoint(cfg.checkpoint)  # fails early on a bad checkpoint
+        self.task = ckpt.policy.task
+        preset = TASKS[self.task]
+        self.env = EnvSpec(
+            task=self.task, control_mode=ckpt.policy.control_mode, backend="cpu",
+            max_episode_steps=cfg.max_episode_steps or preset.max_episode_steps,
+            reward_mode=cfg.reward_mode or preset.reward_mode,
+        )  # fmt: skip
+        self.segment_chunks = cfg.segment_chunks or preset.segment_chunks
+        self.exploration = method(cfg.method, cfg.sigma)
+        self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
+        self.run_dir = Path(cfg.out_dir) / self.run_id
+        self.stack = ExitStack()
+        self.run: Run | None = None
+        self._started_ray = False
+
+    # -- infrastructure ----------------------------------------------------------------------
+    def _redis(self) -> str:
+        url = self.cfg.redis_url or os.environ.get("REDIS_URL")
+        if url:
+            return url
+        # durable across restarts of this command, so a resumed run keeps its weight versions
+        return self.stack.enter_context(local_redis_server(data_dir=self.run_dir / "redis", persistent=True))
+
+    def _ray(self) -> None:
+        import ray
+
+        if ray.is_initialized():
+            return
+        address = self.cfg.ray_address or os.environ.get("RAY_ADDRESS")
+        if address:
+            ray.init(address=address, logging_level="WARNING")
+        else:
+            ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False, logging_level="WARNING")
+        self._started_ray = True
+
+    # -- lifecycle ---------------------------------------------------------------------------
+    def start(self) -> Run:
+        import ray
+
+        cfg = self.cfg
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        redis_url = self._redis()
+        self._ray()
+        registry = RunRegistry(connect(redis_url))
+        config_json = json.loads(json.dumps(asdict(cfg), default=str))
+        with contextlib.suppress(Exception):  # an existing run (resume) keeps its record
+            registry.create(self.run_id, config_json)
+        registry.set_status(self.run_id, "running")
+        (self.run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
+
+        gpu = 1 if _cluster_has_gpu() else 0
+        learner_cfg = LearnerConfig(
+            checkpoint=cfg.checkpoint, run_dir=str(self.run_dir), exploration=self.exploration, ppo=cfg.ppo,
+            segments_per_update=cfg.segments_per_update, max_staleness=cfg.max_staleness,
+            torch_threads=cfg.torch_threads, seed=cfg.seed,
+        )  # fmt: skip
+        learner = (
+            ray.remote(LearnerService)
+            .options(num_cpus=0.5, num_gpus=gpu)
+            .remote(learner_cfg, redis_url=redis_url, run_id=self.run_id)
+        )
+        ray.get(learner.state.remote())  # the first version is published before workers start
+        worker_cfg = WorkerConfig(
+            checkpoint=cfg.checkpoint, env=self.env, exploration=self.exploration,
+            segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness, torch_threads=cfg.torch_threads,
+        )  # fmt: skip
+        worker_cls = ray.remote(RolloutWorker).options(num_cpus=0.5, max_restarts=-1, max_task_retries=0)
+        workers = [
+            worker_cls.remote(worker_cfg, redis_url=redis_url, run_id=self.run_id, index=i, seed=cfg.seed * 1000 + i)
+            for i in range(cfg.workers)
+        ]
+        refs = [w.run.remote() for w in workers]
+        evaluator = ray.remote(Evaluator).options(num_cpus=0.25).remote(
+            cfg.checkpoint, self.exploration, self.env, redis_url=redis_url, run_id=self.run_id,
+            threads=cfg.torch_threads,
+        )  # fmt: skip
+        self.run = Run(cfg, self.run_id, self.run_dir, redis_url, learner, workers, refs, evaluator, self.env)
+        self._write_targets()
+        return self.run
+
+    def _write_targets(self) -> None:
+        """Prometheus file_sd targets for the learner and every rollout actor."""
+        client = connect(self.run.redis_url)
+        targets = {k.decode(): v.decode() for k, v in client.hgetall(f"structrl:{self.run_id}:metrics_targets").items()}
+        sd = [{"targets": [addr], "labels": {"job": "structrl", "component": name, "run": self.run_id}}
+              for name, addr in sorted(targets.items())]  # fmt: skip
+        (self.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
+
+    def check_workers(self) -> None:
+        """Resubmit the collection loop of any worker whose loop ended with an error (the actor
+        died; Ray restarts it)."""
+        import ray
+
+        run = self.run
+        done, _ = ray.wait(run.worker_refs, num_returns=len(run.worker_refs), timeout=0)
+        for ref in done:
+            i = run.worker_refs.index(ref)
+            try:
+                ray.get(ref)
+            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as e:
+                run.restarts += 1
+                self.log(f"rollout worker {i} died ({type(e).__name__}); restarted by Ray, resuming collection")
+            run.worker_refs[i] = run.workers[i].run.remote()
+
+    def kill_worker(self, i: int) -> None:
+        """Kill rollout actor i as a crash would (Ray restarts it). For fault tests."""
+        import ray
+
+        ray.kill(self.run.workers[i], no_restart=False)
+
+    def iterate(self) -> dict:
+        import ray
+
+        self.check_workers()
+        return ray.get(self.run.learner.step.remote())
+
+    def run_loop(self) -> dict:
+        import ray
+
+        cfg = self.cfg
+        run = self.run or self.start()
+        tb = self._tensorboard()
+        history = (self.run_dir / "history.jsonl").open("a")
+        evals = (self.run_dir / "evals.jsonl").open("a")
+        seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
+        state = ray.get(run.learner.state.remote())
+        if state["resumed_from"]:
+            self.log(f"resumed from {state['resumed_from']} at iteration {state['iteration']}, "
+                     f"{state['env_steps']} env steps, version {state['version']}")  # fmt: skip
+        pending = [(state["env_steps"], run.evaluator.evaluate.remote(state["version"], seeds))]
+        last_eval = float("nan")
+        t_start, steps_start = time.perf_counter(), state["env_steps"]
+        stats = {"env_steps": state["env_steps"], "iteration": state["iteration"], "version": state["version"]}
+        try:
+            while stats["env_steps"] < cfg.total_env_steps and (
+                cfg.max_iterations is None or stats["iteration"] < cfg.max_iterations
+            ):
+                stats = self.iterate()
+                stats["worker_restarts"] = run.restarts
+                history.write(json.dumps(_jsonable(stats)) + "\n")
+                history.flush()
+                if tb is not None:
+                    for k, v in stats.items():
+                        if isinstance(v, int | float) and np.isfinite(v):
+                            tb.add_scalar(f"train/{k}", v, stats["env_steps"])
+                it = stats["iteration"]
+                if it % cfg.eval_every == 0:
+                    pending.append((stats["env_steps"], run.evaluator.evaluate.remote(stats["version"], seeds)))
+                if it % cfg.checkpoint_every == 0:
+                    ray.get(run.learner.save.remote())
+                last_eval = self._drain(pending, evals, tb, block=False, last=last_eval)
+                rate = (stats["env_steps"] - steps_start) / (time.perf_counter() - t_start)
+                self.log(
+                    f"it {it:4d} | env steps {stats['env_steps']:7d} | train success {stats['success_rate']:.2f} "
+                    f"| eval {last_eval:.2f} | {rate:5.0f} steps/s | v{stats['version']} "
+                    f"| kl {stats.get('approx_kl', 0):.3f} | sigma {stats.get('sigma_mean', 0):.3f}"
+                )
+            pending.append((stats["env_steps"], run.evaluator.evaluate.remote(stats["version"], seeds)))
+            path = ray.get(run.learner.save.remote())
+            last_eval = self._drain(pending, evals, tb, block=True, last=last_eval)
+            summary = {"run_id": self.run_id, "task": self.task, "method": cfg.method, "seed": cfg.seed,
+                       "env_steps": stats["env_steps"], "iterations": stats["iteration"],
+                       "version": stats["version"], "final_eval_success": last_eval, "checkpoint": path,
+                       "worker_restarts": run.restarts, "run_dir": str(self.run_dir)}  # fmt: skip
+            RunRegistry(connect(run.redis_url)).update_summary(self.run_id, summary)
+            RunRegistry(connect(run.redis_url)).set_status(self.run_id, "finished")
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+            return summary
+        except BaseException:
+            RunRegistry(connect(run.redis_url)).set_status(self.run_id, "failed")
+            raise
+        finally:
+            history.close()
+            evals.close()
+            if tb is not None:
+                tb.close()
+
+    def _drain(self, pending, evals, tb, *, block: bool, last: float) -> float:
+        import ray
+
+        while pending:
+            steps, ref = pending[0]
+            ready, _ = ray.wait([ref], timeout=None if block else 0)
+            if not ready:
+                break
+            pending.pop(0)
+            res = ray.get(ref)
+            res["env_steps"] = steps
+            evals.write(json.dumps(res) + "\n")
+            evals.flush()
+            if tb is not None:
+                tb.add_scalar("eval/success_at_end", res["success_at_end"], steps)
+            self.run.learner.record_eval.remote(res["success_at_end"])
+            last = res["success_at_end"]
+        return last
+
+    def _tensorboard(self):
+        if not self.cfg.tensorboard:
+            return None
+        from torch.utils.tensorboard import SummaryWriter
+
+        return SummaryWriter(str(self.run_dir / "tensorboard"))
+
+    def close(self) -> None:
+        import ray
+
+        if self.run is not None:
+            try:
+                RunRegistry(connect(self.run.redis_url)).set_status(self.run_id, "finished")
+                for w in self.run.workers:
+                    ray.kill(w, no_restart=True)
+                ray.kill(self.run.learner, no_restart=True)
+                ray.kill(self.run.evaluator, no_restart=True)
+            except Exception:  # the cluster may already be gone
+                pass
+        if self._started_ray:
+            ray.shutdown()
+        self.stack.close()
+
+
+def _cluster_has_gpu() -> bool:
+    import ray
+
+    return ray.cluster_resources().get("GPU", 0) >= 1
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in d.items()}
+
+
+def train(cfg: TrainConfig, *, log=print) -> dict:
+    trainer = Trainer(cfg, log=log)
+    try:
+        trainer.start()
+        return trainer.run_loop()
+    finally:
+        trainer.close()
+
+
+__all__ = ["Evaluator", "TrainConfig", "Trainer", "train"]
