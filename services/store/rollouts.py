@@ -1,0 +1,134 @@
+"""On-policy rollout queue: workers push version-tagged batches, the learner pops fresh ones.
+
+A Redis list per run (`structrl:run:R:rollouts:queue`): RPUSH by workers, BLPOP/LPOP by the learner,
+so batches are consumed in arrival order and each is delivered once. A batch collected by a
+policy older than `current_version - max_staleness` is dropped on pop and counted, so on-policy
+losses never see data from a policy too far from the one being updated.
+
+Delivery is at most once: batches popped by a learner that then crashes are lost, which is
+acceptable for on-policy data (it would be stale after the restart anyway).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import redis
+
+from services.store.keys import check_name, run_key
+from services.store.serialize import SerializationError, pack_arrays, unpack_arrays
+
+# Reserved meta keys written by push(); the rest of the meta map is the caller's.
+VERSION = "version"
+WORKER_ID = "worker_id"
+PUSHED_AT = "pushed_at"
+_RESERVED = (VERSION, WORKER_ID, PUSHED_AT)
+
+
+@dataclass
+class RolloutBatch:
+    """One pushed batch: its arrays (leading axis = transitions), the collecting policy version,
+    the worker that sent it, and any extra meta (including `pushed_at`, a Unix time)."""
+
+    arrays: dict[str, np.ndarray]
+    version: int
+    worker_id: str
+    meta: dict = field(default_factory=dict)
+
+
+class RolloutQueue:
+    """Rollout batches of one run, with a staleness bound enforced on pop."""
+
+    def __init__(self, client: redis.Redis, run_id: str, *, max_staleness: int) -> None:
+        if max_staleness < 0:
+            raise ValueError(f"max_staleness must be >= 0, got {max_staleness}")
+        self.run_id = check_name("run_id", run_id)
+        self.max_staleness = max_staleness
+        self._client = client
+        self._queue = run_key(run_id, "rollouts", "queue")
+        self._stale = run_key(run_id, "rollouts", "dropped_stale")
+        self._malformed = run_key(run_id, "rollouts", "dropped_malformed")
+
+    def push(self, batch: dict[str, np.ndarray], *, version: int, worker_id: str, meta: dict | None = None) -> None:
+        """Append `batch` collected by policy `version` on `worker_id`."""
+        if not batch:
+            raise ValueError("batch must hold at least one array")
+        if not isinstance(version, int) or isinstance(version, bool) or version < 0:
+            raise ValueError(f"version must be a non-negative int, got {version!r}")
+        if not isinstance(worker_id, str) or not worker_id:
+            raise ValueError(f"worker_id must be a non-empty str, got {worker_id!r}")
+        clash = sorted(set(meta or {}) & set(_RESERVED))
+        if clash:
+            raise ValueError(f"meta keys {clash} are reserved by the rollout queue")
+        full_meta = {**(meta or {}), VERSION: version, WORKER_ID: worker_id, PUSHED_AT: time.time()}
+        self._client.rpush(self._queue, pack_arrays(batch, full_meta))
+
+    def pop(self, *, current_version: int, max_items: int, timeout: float) -> list[RolloutBatch]:
+        """Up to `max_items` fresh batches, oldest first, waiting up to `timeout` s for the first.
+
+        Stale batches (version < current_version - max_staleness) are dropped and counted in
+        `dropped_stale()`; the wait continues until a fresh batch arrives or the time is up, so
+        an empty list means nothing fresh came within `timeout`. timeout <= 0 never blocks.
+        """
+        if max_items < 1:
+            raise ValueError(f"max_items must be >= 1, got {max_items}")
+        oldest_ok = current_version - self.max_staleness
+        deadline = time.monotonic() + max(timeout, 0.0)
+        while True:
+            raw = self._take(max_items, deadline)
+            batches = self._decode(raw)
+            fresh = [b for b in batches if b.version >= oldest_ok]
+            n_stale = len(batches) - len(fresh)
+            if n_stale:
+                self._client.incrby(self._stale, n_stale)
+            # After dropping only stale items, look again even past the deadline: fresh batches
+            # may wait behind them, and the queue drains, so this ends.
+            if fresh or (not raw and time.monotonic() >= deadline):
+                return fresh
+
+    def _take(self, max_items: int, deadline: float) -> list[bytes]:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            return self._client.lpop(self._queue, max_items) or []
+        # BLPOP waits for the first item (0 would mean forever, hence the floor), LPOP takes the rest.
+        first = self._client.blpop([self._queue], timeout=max(remaining, 0.01))
+        if first is None:
+            return []
+        rest = self._client.lpop(self._queue, max_items - 1) if max_items > 1 else None
+        return [first[1], *(rest or [])]
+
+    def _decode(self, raw: list[bytes]) -> list[RolloutBatch]:
+        out: list[RolloutBatch] = []
+        n_malformed = 0
+        for item in raw:
+            try:
+                arrays, meta = unpack_arrays(item)
+                version, worker_id = meta.pop(VERSION), meta.pop(WORKER_ID)
+                if not isinstance(version, int) or not isinstance(worker_id, str):
+                    raise SerializationError(f"bad version {version!r} or worker_id {worker_id!r}")
+            except (SerializationError, KeyError):
+                # One bad producer must not stop the learner: count it where monitoring can see it.
+                n_malformed += 1
+                continue
+            out.append(RolloutBatch(arrays=arrays, version=version, worker_id=worker_id, meta=meta))
+        if n_malformed:
+            self._client.incrby(self._malformed, n_malformed)
+        return out
+
+    def depth(self) -> int:
+        """Batches waiting in the queue (stale ones included until popped)."""
+        return int(self._client.llen(self._queue))
+
+    def dropped_stale(self) -> int:
+        """Batches dropped on pop for exceeding the staleness bound, since the queue was created."""
+        return int(self._client.get(self._stale) or 0)
+
+    def dropped_malformed(self) -> int:
+        """Batches dropped on pop because they could not be decoded."""
+        return int(self._client.get(self._malformed) or 0)
+
+    def clear(self) -> None:
+        """Drop all waiting batches (e.g. when a learner restarts from a checkpoint)."""
+        self._client.delete(self._queue)
