@@ -27,6 +27,7 @@ from services.learner.service import LearnerConfig, LearnerService
 from services.presets import TASKS, method
 from services.rollout.worker import RolloutWorker, WorkerConfig
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
+from services.store.keys import run_key
 from structrl.checkpoint import load_checkpoint
 from structrl.envs.maniskill import EnvSpec
 
@@ -180,11 +181,14 @@ class Trainer:
             checkpoint=cfg.checkpoint, env=self.env, exploration=self.exploration,
             segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness, torch_threads=cfg.torch_threads,
         )  # fmt: skip
-        worker_cls = ray.remote(RolloutWorker).options(num_cpus=0.5, max_restarts=-1, max_task_retries=0)
+        # max_concurrency=2: `ping` answers while `run` collects (two threads in the actor)
+        worker_cls = ray.remote(RolloutWorker).options(num_cpus=0.5, max_restarts=-1, max_task_retries=0,
+                                                       max_concurrency=2)  # fmt: skip
         workers = [
             worker_cls.remote(worker_cfg, redis_url=redis_url, run_id=self.run_id, index=i, seed=cfg.seed * 1000 + i)
             for i in range(cfg.workers)
         ]
+        self._wait_ready(workers)  # constructed: envs made, metrics served
         refs = [w.run.remote() for w in workers]
         evaluator = ray.remote(Evaluator).options(num_cpus=0.25).remote(
             cfg.checkpoint, self.exploration, self.env, redis_url=redis_url, run_id=self.run_id,
@@ -197,7 +201,7 @@ class Trainer:
     def _write_targets(self) -> None:
         """Prometheus file_sd targets for the learner and every rollout actor."""
         client = connect(self.run.redis_url)
-        targets = {k.decode(): v.decode() for k, v in client.hgetall(f"structrl:{self.run_id}:metrics_targets").items()}
+        targets = {k.decode(): v.decode() for k, v in client.hgetall(run_key(self.run_id, "metrics_targets")).items()}
         sd = [{"targets": [addr], "labels": {"job": "structrl", "component": name, "run": self.run_id}}
               for name, addr in sorted(targets.items())]  # fmt: skip
         (self.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
@@ -209,14 +213,40 @@ class Trainer:
 
         run = self.run
         done, _ = ray.wait(run.worker_refs, num_returns=len(run.worker_refs), timeout=0)
+        dead = []
         for ref in done:
             i = run.worker_refs.index(ref)
             try:
                 ray.get(ref)
-            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError) as e:
+            except (
+                ray.exceptions.RayActorError,
+                ray.exceptions.RayTaskError,
+                ray.exceptions.ActorUnavailableError,
+            ) as e:
                 run.restarts += 1
                 self.log(f"rollout worker {i} died ({type(e).__name__}); restarted by Ray, resuming collection")
+            dead.append(i)
+        if dead:
+            self._wait_ready([run.workers[i] for i in dead])
+            self._write_targets()  # a restarted actor serves its metrics on a new port
+        for i in dead:
             run.worker_refs[i] = run.workers[i].run.remote()
+
+    @staticmethod
+    def _wait_ready(actors: list, timeout: float = 120.0) -> None:
+        """Block until every actor answers a ping (a restarting one is briefly unavailable)."""
+        import ray
+
+        deadline = time.monotonic() + timeout
+        for actor in actors:
+            while True:
+                try:
+                    ray.get(actor.ping.remote())
+                    break
+                except ray.exceptions.ActorUnavailableError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.5)
 
     def kill_worker(self, i: int) -> None:
         """Kill rollout actor i as a crash would (Ray restarts it). For fault tests."""

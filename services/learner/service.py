@@ -18,6 +18,7 @@ import torch
 from services.learner.ppo import PPOConfig, PPOLearner
 from services.metrics import LearnerMetrics, serve
 from services.store import RolloutQueue, WeightStore, connect
+from services.store.keys import run_key
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import checkpoint_name, find_latest, load_checkpoint, load_train_state, mark_latest
 
@@ -70,7 +71,7 @@ class LearnerService:
             serve(self.metrics.registry, port=cfg.metrics_port) if cfg.metrics_port is not None else None
         )
         if self.metrics_port is not None:
-            self.client.hset(f"structrl:{run_id}:metrics_targets", "learner", f"127.0.0.1:{self.metrics_port}")
+            self.client.hset(run_key(run_id, "metrics_targets"), "learner", f"127.0.0.1:{self.metrics_port}")
 
     @property
     def agent(self) -> Agent:

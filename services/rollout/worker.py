@@ -17,6 +17,7 @@ import torch
 from services.metrics import RolloutMetrics, serve
 from services.rollout.segments import SegmentCollector
 from services.store import RolloutQueue, RunRegistry, WeightStore, connect
+from services.store.keys import run_key
 from structrl.agent import Agent, ExplorationSpec
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 
@@ -47,13 +48,13 @@ class RolloutWorker:
         self.sync_weights()
         # a restarted worker gets a fresh seed stream: replaying the dead one's episodes would
         # duplicate data, so the restart count enters the seed
-        restarts = self.client.incr(f"structrl:{run_id}:worker:{index}:starts") - 1
+        restarts = self.client.incr(run_key(run_id, "worker", index, "starts")) - 1
         self.collector = SegmentCollector(self.agent, ChunkedEnv(cfg.env), worker_seed=seed + 1000 * int(restarts))
         self.metrics = RolloutMetrics.create(self.name)
         self.metrics_port = None
         if cfg.metrics_port is not None:
             self.metrics_port = serve(self.metrics.registry, port=cfg.metrics_port)
-            self.client.hset(f"structrl:{run_id}:metrics_targets", self.name, f"127.0.0.1:{self.metrics_port}")
+            self.client.hset(run_key(run_id, "metrics_targets"), self.name, f"127.0.0.1:{self.metrics_port}")
 
     def sync_weights(self) -> bool:
         latest = self.weights.latest_version()

@@ -1,0 +1,130 @@
+"""Training on real parts: local Ray (2 CPUs), a real redis-server, real ManiSkill episodes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from services.learner.ppo import PPOConfig
+from services.learner.service import LearnerConfig, LearnerService
+from services.rollout.segments import SegmentCollector
+from services.store import RolloutQueue, WeightStore, connect
+from services.train import TrainConfig, Trainer, train
+from structrl.agent import Agent, ExplorationSpec
+from structrl.envs import ChunkedEnv, EnvSpec
+
+
+@pytest.fixture(scope="module")
+def sft_checkpoint(tmp_path_factory, pushcube_demos):
+    from structrl.sft import ModelSize, SFTConfig, train_sft
+
+    out = tmp_path_factory.mktemp("sft")
+    return str(train_sft(SFTConfig(demos=str(pushcube_demos), out_dir=str(out), steps=5, batch_size=16,
+                                   model=ModelSize(width=32, depth=1, heads=2))))  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    import ray
+
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="ERROR")
+    yield
+    ray.shutdown()
+
+
+def _cfg(ckpt, out, redis_url, **kw):
+    base = dict(checkpoint=ckpt, workers=2, segment_chunks=4, segments_per_update=2, total_env_steps=10**9,
+                max_iterations=3, eval_every=2, eval_episodes=2, checkpoint_every=2, max_episode_steps=20,
+                out_dir=str(out), redis_url=redis_url, tensorboard=True,
+                ppo=PPOConfig(critic_warmup_updates=1, epochs=2, minibatch=8))  # fmt: skip
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, redis_url, ray_local):
+    cfg = _cfg(sft_checkpoint, tmp_path, redis_url, run_id="few")
+    summary = train(cfg, log=lambda *_: None)
+    run_dir = tmp_path / "few"
+    assert summary["iterations"] == 3 and summary["version"] == 3
+    history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert [h["version"] for h in history] == [1, 2, 3]
+    assert sum(h["batch_env_steps"] for h in history) == summary["env_steps"] > 0
+    assert (run_dir / "checkpoints" / "step_00000002").is_dir() and (run_dir / "checkpoints" / "latest").exists()
+    assert list((run_dir / "tensorboard").iterdir())
+    evals = [json.loads(x) for x in (run_dir / "evals.jsonl").read_text().splitlines()]
+    assert [e["version"] for e in evals] == [0, 2, 3] and all(e["episodes"] == 2 for e in evals)
+    targets = json.loads((run_dir / "prometheus_targets.json").read_text())
+    assert {t["labels"]["component"] for t in targets} == {"learner", "worker-0", "worker-1"}
+
+    store = WeightStore(connect(redis_url), "few")
+    _, v0, _ = store.load(0)
+    _, v3, _ = store.load(3)
+    moved = [k for k in v0 if k.startswith("model.") and not torch.equal(v0[k], v3[k])]
+    assert moved, "PPO updates changed no decoder weight"
+
+    # resume: the learner continues from its checkpoint and the version in Redis
+    resumed = train(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", max_iterations=5), log=lambda *_: None)
+    history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
+    assert [h["iteration"] for h in history] == [1, 2, 3, 4, 5]
+    assert resumed["version"] > summary["version"]
+    assert resumed["env_steps"] == sum(h["batch_env_steps"] for h in history)
+
+
+def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_checkpoint, redis_url, ray_local):
+    trainer = Trainer(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="faults"), log=lambda *_: None)
+    try:
+        trainer.start()
+        import ray
+
+        first = trainer.iterate()
+        trainer.kill_worker(0)
+        iterations = 0
+        while trainer.run.restarts == 0 and iterations < 30:  # the other worker keeps training going
+            trainer.iterate()
+            iterations += 1
+        assert trainer.run.restarts == 1
+        restarted_at = trainer.iterate()["version"]
+        for _ in range(3):
+            last = trainer.iterate()
+        assert last["version"] == first["version"] + iterations + 4
+        # the restarted actor was constructed again (a new seed stream) and acts with new weights
+        assert connect(redis_url).get("structrl:run:faults:worker:0:starts") == b"2"
+        assert ray.get(trainer.run.workers[0].ping.remote())["version"] >= restarted_at
+    finally:
+        trainer.close()
+
+
+def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_url):
+    client = connect(redis_url)
+    learner = LearnerService(
+        LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "stale"), segments_per_update=2,
+                      max_staleness=1, ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8),
+                      metrics_port=None),
+        redis_url=redis_url, run_id="stale",
+    )  # fmt: skip
+    agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
+    collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
+    queue = RolloutQueue(client, "stale", max_staleness=1)
+
+    def push(version):
+        seg, st, steps = collector.collect(4)
+        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
+                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        queue.push(seg, version=version, worker_id="w")
+
+    for _ in range(2):
+        push(0)
+    assert learner.step()["version"] == 1
+    for _ in range(2):
+        push(1)
+    assert learner.step()["version"] == 2
+    # version 0 is now beyond the bound (2 - 1 = 1): these two are dropped, the fresh ones used
+    push(0)
+    push(0)
+    push(2)
+    push(2)
+    stats = learner.step()
+    assert stats["stale_dropped"] == 2 and stats["staleness"] == 0.0 and stats["version"] == 3
