@@ -6,6 +6,7 @@ starts and reports progress on the terminal; results go to files whose paths it 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -102,6 +103,7 @@ class EvalCmd:
     videos: int = 0
     out: str | None = None  # JSON report path; default: <checkpoint>/eval.json
     max_episode_steps: int | None = None
+    denoise_steps: int | None = None  # override the checkpoint's T (the ODE is valid at any T)
     device: str = "cpu"
 
 
@@ -113,6 +115,8 @@ def run_eval(cmd: EvalCmd) -> dict:
 
     ckpt = load_checkpoint(cmd.checkpoint)
     policy = FlowPolicy.from_checkpoint(ckpt, device=cmd.device)
+    if cmd.denoise_steps is not None:
+        policy.config = dataclasses.replace(policy.config, denoise_steps=cmd.denoise_steps)
     spec = EnvSpec(
         task=policy.config.task,
         control_mode=policy.config.control_mode,
@@ -228,7 +232,7 @@ def run_plot(cmd: PlotCmd) -> dict:
 # ---------------------------------------------------------------------------- quickstart
 @dataclass(frozen=True)
 class QuickstartCmd:
-    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation."""
+    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run."""
 
     task: str = "PushCube-v1"
     demos: int = 10
@@ -236,6 +240,8 @@ class QuickstartCmd:
     eval_episodes: int = 50
     videos: int = 2
     workers: int = 2
+    train_env_steps: int = 6000  # 0 skips the RL stage
+    method: str = "structrl"
     out: str = "runs/quickstart"
     model: ModelSize = field(default_factory=ModelSize)
 
