@@ -273,6 +273,18 @@ def run_quickstart(cmd: QuickstartCmd) -> dict:
             out=str(out / "eval" / f"{cmd.task}.json"),
         )
     )
+    if cmd.train_env_steps > 0:
+        from services.train import TrainConfig
+
+        summary = run_train(TrainConfig(checkpoint=str(ckpt), method=cmd.method, total_env_steps=cmd.train_env_steps,
+                                        eval_every=5, eval_episodes=10, checkpoint_every=10,
+                                        out_dir=str(out / "train")))  # fmt: skip
+        run_plot(PlotCmd(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
+                         title=f"{cmd.method} on {cmd.task}"))  # fmt: skip
+        report["train"] = summary
+        print(f"training history: {summary['run_dir']}/history.jsonl, evaluations: {summary['run_dir']}/evals.jsonl, "
+              f"TensorBoard: {summary['run_dir']}/tensorboard, Prometheus targets: "
+              f"{summary['run_dir']}/prometheus_targets.json")  # fmt: skip
     print(f"quickstart finished in {time.perf_counter() - t0:.0f} s")
     return report
 
