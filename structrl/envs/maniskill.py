@@ -43,7 +43,7 @@ class EnvSpec:
     backend: str = "auto"  # "auto" (GPU simulation when CUDA is present), "cpu" or "gpu"
     max_episode_steps: int | None = None  # None: the task's horizon from TASK_HORIZONS
     image_size: int = 64
-    reward_mode: str = "normalized_dense"  # ManiSkill's: "sparse", "dense", "normalized_dense", "none"
+    reward_mode: str | None = None  # None: the task's default; else "sparse", "dense", "normalized_dense", "none"
 
     def __post_init__(self) -> None:
         if self.task not in TASK_HORIZONS:
@@ -55,7 +55,7 @@ class EnvSpec:
             raise ValueError(f"backend must be 'auto', 'cpu' or 'gpu', got {self.backend!r}")
         if self.num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {self.num_envs}")
-        if self.reward_mode not in ("sparse", "dense", "normalized_dense", "none"):
+        if self.reward_mode not in (None, "sparse", "dense", "normalized_dense", "none"):
             raise ValueError(f"unknown reward_mode {self.reward_mode!r}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
@@ -116,8 +116,9 @@ def make_gym_env(spec: EnvSpec, *, render: bool = False, max_episode_steps: int 
         sim_backend="physx_cpu" if backend == "cpu" else "physx_cuda",
         max_episode_steps=max_episode_steps or spec.horizon,
         render_mode="rgb_array" if render else None,
-        reward_mode=spec.reward_mode,
     )
+    if spec.reward_mode is not None:
+        kwargs["reward_mode"] = spec.reward_mode
     if spec.obs_mode == "state" and not render:
         kwargs["render_backend"] = "none"
     if spec.obs_mode == "rgb":

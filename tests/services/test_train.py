@@ -65,6 +65,11 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     moved = [k for k in v0 if k.startswith("model.") and not torch.equal(v0[k], v3[k])]
     assert moved, "PPO updates changed no decoder weight"
 
+    from services.plot import plot_runs
+
+    curves = plot_runs([run_dir], tmp_path / "curve.png")
+    assert curves["structrl"]["seeds"] == 1 and (tmp_path / "curve.png").stat().st_size > 5000
+
     # resume: the learner continues from its checkpoint and the version in Redis
     resumed = train(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", max_iterations=5), log=lambda *_: None)
     history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
@@ -80,6 +85,9 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         import ray
 
         first = trainer.iterate()
+        scraped = _scrape_all(tmp_path / "faults" / "prometheus_targets.json")
+        assert scraped["learner"]["structrl_learner_policy_version"] == first["version"]
+        assert scraped["worker-0"]["structrl_rollout_env_steps_total"] > 0
         trainer.kill_worker(0)
         iterations = 0
         while trainer.run.restarts == 0 and iterations < 30:  # the other worker keeps training going
@@ -95,6 +103,20 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         assert ray.get(trainer.run.workers[0].ping.remote())["version"] >= restarted_at
     finally:
         trainer.close()
+
+
+def _scrape_all(targets_file) -> dict[str, dict[str, float]]:
+    """GET every target's /metrics and parse it with Prometheus' own text parser."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    out = {}
+    for t in json.loads(targets_file.read_text()):
+        body = urllib.request.urlopen(f"http://{t['targets'][0]}/metrics", timeout=10).read().decode()
+        out[t["labels"]["component"]] = {s.name: s.value for fam in text_string_to_metric_families(body)
+                                         for s in fam.samples}  # fmt: skip
+    return out
 
 
 def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_url):
