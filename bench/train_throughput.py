@@ -54,10 +54,16 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) 
         stats = [trainer.iterate() for _ in range(iterations)]
         wall = time.perf_counter() - t0
         steps = stats[-1]["env_steps"] - first["env_steps"]
+        import ray
+
+        state = ray.get(trainer.run.learner.state.remote())
         return {"workers": workers, "env_steps": steps, "seconds": round(wall, 2),
                 "env_steps_per_s": round(steps / wall, 1), "updates_per_s": round(iterations / wall, 3),
                 "update_seconds_mean": round(float(np.mean([s["update_seconds"] for s in stats])), 3),
-                "staleness_mean": round(float(np.mean([s["staleness"] for s in stats])), 3)}  # fmt: skip
+                "staleness_mean": round(float(np.mean([s["staleness"] for s in stats])), 3),
+                "publish_to_rollout_p50_s": state["weight_latency_p50"],
+                "publish_to_rollout_p95_s": state["weight_latency_p95"],
+                "latency_samples": state["weight_latency_count"]}  # fmt: skip
     finally:
         trainer.close()
 

@@ -9,12 +9,12 @@ from structrl.agent import ExplorationSpec
 # The paper's comparisons (Sec. 5, ablation b). sigma is the base noise level in the policy's
 # action space (controller units); the in-chain schemes ignore it and use their own scales.
 METHODS: dict[str, ExplorationSpec] = {
-    "structrl": ExplorationSpec("structrl", 0.1),
-    "structrl_rho_low": ExplorationSpec("structrl_rho_low", 0.1),
-    "gaussian": ExplorationSpec("gaussian", 0.1),
-    "flow_sde": ExplorationSpec("flow_sde", 0.1),
-    "flow_noise": ExplorationSpec("flow_noise", 0.1),
-    "flow_sde_structured": ExplorationSpec("flow_sde_structured", 0.1),
+    "structrl": ExplorationSpec("structrl", 0.05),
+    "structrl_rho_low": ExplorationSpec("structrl_rho_low", 0.05),
+    "gaussian": ExplorationSpec("gaussian", 0.05),
+    "flow_sde": ExplorationSpec("flow_sde", 0.05),
+    "flow_noise": ExplorationSpec("flow_noise", 0.05),
+    "flow_sde_structured": ExplorationSpec("flow_sde_structured", 0.05),
 }
 
 

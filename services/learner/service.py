@@ -54,6 +54,7 @@ class LearnerService:
         self.learner = PPOLearner(agent, cfg.ppo, device=device, seed=cfg.seed)
         self.env_steps = 0
         self.iteration = 0
+        self.weight_latencies: list[float] = []
         if resume is not None:
             state = load_train_state(resume)
             if state is not None:
@@ -101,6 +102,7 @@ class LearnerService:
         self.iteration += 1
         steps = int(sum(int(s["env_steps"]) for s in segments))
         self.env_steps += steps
+        self.weight_latencies.extend(float(x) for s in segments for x in s.get("weight_latency", ()))
         returns = np.concatenate([s["ep_return"] for s in segments])
         succ = np.concatenate([s["ep_success"] for s in segments])
         stats.update(
@@ -142,5 +144,9 @@ class LearnerService:
         return str(path)
 
     def state(self) -> dict:
+        lat = np.asarray(self.weight_latencies)
         return {"version": self.version, "iteration": self.iteration, "env_steps": self.env_steps,
-                "resumed_from": self.resumed_from, "metrics_port": self.metrics_port}  # fmt: skip
+                "resumed_from": self.resumed_from, "metrics_port": self.metrics_port,
+                "weight_latency_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+                "weight_latency_p95": float(np.percentile(lat, 95)) if len(lat) else None,
+                "weight_latency_count": len(lat)}  # fmt: skip

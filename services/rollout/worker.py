@@ -45,6 +45,7 @@ class RolloutWorker:
         self.registry = RunRegistry(self.client)
         self.agent = Agent.from_checkpoint(cfg.checkpoint, cfg.exploration).eval()
         self.version = -1
+        self._latencies: list[float] = []
         self.sync_weights()
         # a restarted worker gets a fresh seed stream: replaying the dead one's episodes would
         # duplicate data, so the restart count enters the seed
@@ -62,6 +63,8 @@ class RolloutWorker:
             return False
         version, tensors, _ = self.weights.load(latest)
         self.agent.load_tensors(tensors)
+        if self.version >= 0:  # publish-to-rollout latency (publisher's and worker's wall clocks)
+            self._latencies.append(time.time() - self.weights.info(version).created)
         self.version = version
         return True
 
@@ -75,6 +78,8 @@ class RolloutWorker:
         seg["ep_return"] = np.asarray(stats.returns, np.float32)
         seg["ep_success"] = np.asarray(stats.successes, bool)
         seg["ep_length"] = np.asarray(stats.lengths, np.int64)
+        seg["weight_latency"] = np.asarray(self._latencies, np.float64)
+        self._latencies = []
         self.queue.push(seg, version=self.version, worker_id=self.name)
         m = self.metrics
         m.env_steps.inc(steps)
