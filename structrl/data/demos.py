@@ -1,0 +1,297 @@
+"""Demonstrations from ManiSkill's motion-planning solutions, converted to the training mode.
+
+For each seed: the official solution plans in `pd_joint_pos`; the joint-position actions are
+then re-executed through ManiSkill's controller conversion into the target control mode
+(`pd_ee_delta_pose` by default) on a second env whose every step we record. A demo is kept
+when the converted execution succeeds; it ends at the first successful step.
+
+Output is one directory, written atomically, in ManiSkill's trajectory layout:
+  trajectory.h5     traj_<i>/{obs [L+1,S], actions [L,D], rewards, terminated, truncated, success}
+  trajectory.json   env_info + per-episode metadata (seed, control mode, length)
+  stats.json        observation / action normalisation statistics
+  manifest.json     what was generated, how fast, and the sha256 of every file
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from structrl.data.io import atomic_dir, sha256_file
+from structrl.data.normalize import NormStats
+from structrl.envs.groups import FIXED_GRIPPER_SUFFIX
+from structrl.envs.maniskill import FIXED_GRIPPER_COMMAND, EnvSpec, make_gym_env
+
+# Conversion may take a few extra steps per planned step; this cap only bounds a runaway.
+_RECORD_STEP_CAP = 2000
+DEMO_FILES = ("trajectory.h5", "trajectory.json", "stats.json")
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    task: str = "PushCube-v1"
+    num_demos: int = 10
+    seed: int = 0
+    control_mode: str = "pd_ee_delta_pose"
+    workers: int = 1
+    max_attempts: int | None = None  # None: 5 x num_demos seeds before giving up
+
+    def __post_init__(self) -> None:
+        EnvSpec(task=self.task, control_mode=self.control_mode)  # validates task and mode
+        if self.num_demos < 1:
+            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
+
+        if self.task not in MP_SOLUTIONS:
+            raise ValueError(f"ManiSkill has no motion-planning solution for {self.task!r}")
+
+
+@dataclass
+class Episode:
+    seed: int
+    obs: np.ndarray  # [L+1, S]
+    actions: np.ndarray  # [L, D]
+    rewards: np.ndarray  # [L]
+    success: np.ndarray  # [L]
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+
+class _StepRecorder:
+    """Wraps a gym env and records every step that passes through it."""
+
+    def __init__(self, env) -> None:
+        self._env = env
+        self.obs: list[np.ndarray] = []
+        self.actions: list[np.ndarray] = []
+        self.rewards: list[float] = []
+        self.success: list[bool] = []
+        self.done = False
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, **kwargs):
+        obs, info = self._env.reset(**kwargs)
+        self.obs = [_flat(obs)]
+        self.actions, self.rewards, self.success, self.done = [], [], [], False
+        return obs, info
+
+    def step(self, action):
+        out = self._env.step(action)
+        obs, reward, terminated, truncated, info = out
+        if not self.done:  # stop recording at the first success (or termination)
+            self.obs.append(_flat(obs))
+            self.actions.append(np.asarray(_np(action), np.float32).reshape(-1))
+            self.rewards.append(float(_np(reward).reshape(-1)[0]))
+            succ = bool(_np(info.get("success", False)).reshape(-1)[0])
+            self.success.append(succ)
+            self.done = succ or bool(_np(terminated).reshape(-1)[0]) or len(self.actions) >= _RECORD_STEP_CAP
+        return out
+
+
+def _np(x):
+    return x.detach().cpu().numpy() if hasattr(x, "detach") else np.asarray(x)
+
+
+def _flat(obs) -> np.ndarray:
+    return np.asarray(_np(obs), np.float32).reshape(-1)
+
+
+class _Worker:
+    """Per-process envs: the planner's (joint position), the replay source, the recorded target."""
+
+    def __init__(self, cfg: DemoConfig) -> None:
+        import gymnasium as gym
+        import mani_skill.envs  # noqa: F401
+        from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
+
+        self.cfg = cfg
+        self.solve = MP_SOLUTIONS[cfg.task]
+        spec = EnvSpec(task=cfg.task, control_mode=cfg.control_mode, backend="cpu")
+        self.fixed_gripper = cfg.control_mode.endswith(FIXED_GRIPPER_SUFFIX)
+
+        def joint_env():
+            return gym.make(
+                cfg.task,
+                obs_mode="none",
+                control_mode="pd_joint_pos",
+                sim_backend="physx_cpu",
+                render_backend="none",
+                max_episode_steps=_RECORD_STEP_CAP,
+            )
+
+        self.plan_env = _ActionLog(joint_env())
+        self.source_env = joint_env()
+        target, _ = make_gym_env(spec, max_episode_steps=_RECORD_STEP_CAP)
+        self.target_env = _StepRecorder(target)
+
+    def __call__(self, seed: int) -> Episode | None:
+        from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
+
+        try:
+            self.plan_env.actions = []
+            res = self.solve(self.plan_env, seed=seed, debug=False, vis=False)
+        except Exception:  # the official solutions raise on some unreachable poses
+            return None
+        if res == -1 or not self.plan_env.actions:
+            return None
+        self.source_env.reset(seed=seed)
+        self.target_env.reset(seed=seed)
+        # Same seed, same initial state; copying it makes sure. The recorded first observation
+        # stays the one reset returned: observing again after set_state_dict would report
+        # contact-derived features (PickCube's is_grasped) of the previous episode's last state.
+        self.target_env.unwrapped.set_state_dict(self.source_env.unwrapped.get_state_dict())
+        from_pd_joint_pos(
+            self.cfg.control_mode.removesuffix(FIXED_GRIPPER_SUFFIX),
+            np.stack(self.plan_env.actions),
+            self.source_env,
+            self.target_env,
+        )
+        rec = self.target_env
+        if not rec.success or not rec.success[-1]:
+            return None
+        actions = np.stack(rec.actions)
+        if self.fixed_gripper:
+            if not np.allclose(actions[:, -1], FIXED_GRIPPER_COMMAND, atol=1e-3):
+                raise ValueError(
+                    f"{self.cfg.task}'s motion-planned demos move the gripper; "
+                    f"{self.cfg.control_mode!r} holds it fixed. Use the 7-D control mode for demos."
+                )
+            actions = actions[:, :-1]
+        return Episode(
+            seed=seed,
+            obs=np.stack(rec.obs),
+            actions=actions,
+            rewards=np.asarray(rec.rewards, np.float32),
+            success=np.asarray(rec.success, bool),
+        )
+
+
+class _ActionLog:
+    """Records the joint-position actions the planner sends."""
+
+    def __init__(self, env) -> None:
+        self._env = env
+        self.actions: list[np.ndarray] = []
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, **kwargs):
+        return self._env.reset(**kwargs)
+
+    def step(self, action):
+        self.actions.append(np.asarray(_np(action), np.float32).reshape(-1))
+        return self._env.step(action)
+
+
+_WORKER: _Worker | None = None
+
+
+def _init_worker(cfg: DemoConfig) -> None:
+    global _WORKER
+    _WORKER = _Worker(cfg)
+
+
+def _run_seed(seed: int) -> tuple[int, Episode | None]:
+    assert _WORKER is not None
+    return seed, _WORKER(seed)
+
+
+def iter_demos(cfg: DemoConfig) -> Iterator[tuple[int, Episode | None]]:
+    """(seed, episode or None) in seed order; deterministic whatever the number of workers."""
+    seeds = range(cfg.seed, cfg.seed + (cfg.max_attempts or 5 * cfg.num_demos))
+    if cfg.workers == 1:
+        _init_worker(cfg)
+        for s in seeds:
+            yield _run_seed(s)
+        return
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+        yield from pool.imap(_run_seed, seeds, chunksize=1)
+        pool.terminate()
+
+
+def generate_demos(
+    cfg: DemoConfig,
+    out_dir: str | Path,
+    *,
+    on_progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Generate `cfg.num_demos` successful demos into `out_dir` (atomically); returns it."""
+    episodes: list[Episode] = []
+    attempts = 0
+    start = time.perf_counter()
+    for _, ep in iter_demos(cfg):
+        attempts += 1
+        if ep is not None:
+            episodes.append(ep)
+        if on_progress is not None:
+            on_progress(len(episodes), attempts)
+        if len(episodes) == cfg.num_demos:
+            break
+    elapsed = time.perf_counter() - start
+    if len(episodes) < cfg.num_demos:
+        raise RuntimeError(
+            f"only {len(episodes)} of {cfg.num_demos} demos succeeded in {attempts} attempts on {cfg.task}"
+        )
+    with atomic_dir(out_dir) as tmp:
+        write_episodes(tmp, episodes, cfg)
+        manifest = {
+            "config": asdict(cfg),
+            "num_demos": len(episodes),
+            "attempts": attempts,
+            "seconds": round(elapsed, 3),
+            "demos_per_second": round(len(episodes) / elapsed, 3),
+            "lengths": [ep.length for ep in episodes],
+            "sha256": {name: sha256_file(tmp / name) for name in DEMO_FILES},
+        }
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2))
+    return Path(out_dir)
+
+
+def write_episodes(directory: Path, episodes: list[Episode], cfg: DemoConfig) -> None:
+    import h5py
+
+    with h5py.File(directory / "trajectory.h5", "w") as f:
+        for i, ep in enumerate(episodes):
+            g = f.create_group(f"traj_{i}")
+            g.create_dataset("obs", data=ep.obs)
+            g.create_dataset("actions", data=ep.actions)
+            g.create_dataset("rewards", data=ep.rewards)
+            g.create_dataset("success", data=ep.success)
+            g.create_dataset("terminated", data=ep.success)
+            g.create_dataset("truncated", data=np.zeros(ep.length, bool))
+    meta = {
+        "env_info": {
+            "env_id": cfg.task,
+            "env_kwargs": {"control_mode": cfg.control_mode, "obs_mode": "state", "sim_backend": "physx_cpu"},
+        },
+        "source_type": "motionplanning",
+        "episodes": [
+            {
+                "episode_id": i,
+                "episode_seed": ep.seed,
+                "reset_kwargs": {"seed": ep.seed},
+                "control_mode": cfg.control_mode,
+                "elapsed_steps": ep.length,
+                "info": {"success": bool(ep.success[-1])},
+            }
+            for i, ep in enumerate(episodes)
+        ],
+    }
+    (directory / "trajectory.json").write_text(json.dumps(meta, indent=2))
+    NormStats.fit(
+        np.concatenate([ep.obs for ep in episodes]), np.concatenate([ep.actions for ep in episodes])
+    ).save(directory / "stats.json")
