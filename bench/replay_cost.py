@@ -23,15 +23,18 @@ from structrl.exploration import ActionSpaceConfig, ActionSpaceScheme
 from structrl.models import FlowModelConfig, Observation, TransformerFlow
 
 
-def timed(fn, repeats: int) -> float:
-    for _ in range(5):
-        fn()
-    samples = []
+def timed_interleaved(fns: dict, repeats: int) -> dict[str, float]:
+    """Median ms per call of each function, calls interleaved so that all see the same load."""
+    for fn in fns.values():
+        for _ in range(3):
+            fn()
+    samples: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(samples)
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            samples[k].append(time.perf_counter() - t0)
+    return {k: 1e3 * statistics.median(v) for k, v in samples.items()}
 
 
 def main() -> None:
@@ -52,14 +55,19 @@ def main() -> None:
     ctx = model.encode(obs).detach()
     x, t = sampled.latent, torch.full((args.batch,), 0.25)
 
-    forward = timed(lambda: model.velocity(x, t, ctx), args.repeats)
-    log_prob = timed(lambda: scheme.log_prob(model, ctx, sampled), args.repeats)
-
     def step():
         model.zero_grad(set_to_none=True)
         scheme.log_prob(model, ctx, sampled).mean().backward()
 
-    backward = timed(step, args.repeats)
+    ms = timed_interleaved(
+        {
+            "forward": lambda: model.velocity(x, t, ctx),
+            "log_prob": lambda: scheme.log_prob(model, ctx, sampled),
+            "backward": step,
+        },
+        args.repeats,
+    )
+    forward, log_prob, backward = ms["forward"], ms["log_prob"], ms["backward"]
     print(json.dumps({
         "batch": args.batch, "chunk": 5, "action_dim": 7, "replay_depth": args.depth, "threads": args.threads,
         "decoder_forward_ms": round(forward, 3), "log_prob_ms": round(log_prob, 3),
