@@ -11,8 +11,27 @@ RAY=.venv/bin/ray
 free_port() { .venv/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 GCS=$(free_port); DASH=$(free_port)
 TMP=$(mktemp -d /tmp/structrl-ray.XXXXXX)
-cleanup() { $RAY stop --force >/dev/null 2>&1 || true; rm -rf "$TMP"; }
+# Stop only this cluster's processes (`ray stop` would stop every Ray on the machine): all of
+# them carry the temporary directory in their command lines.
+cleanup() {
+  pkill -TERM -f -- "$TMP" 2>/dev/null || true; sleep 2; pkill -KILL -f -- "$TMP" 2>/dev/null || true
+  rm -rf "$TMP"
+}
 trap cleanup EXIT
 $RAY start --head --node-ip-address=127.0.0.1 --port="$GCS" --dashboard-host=127.0.0.1 --dashboard-port="$DASH" \
   --num-cpus=2 --include-dashboard=true --temp-dir="$TMP" --disable-usage-stats >/dev/null
-$RAY job submit --address "http://127.0.0.1:$DASH" -- "$ROOT/.venv/bin/structrl" train --checkpoint "$CKPT" "$@"
+# the job agent comes up a few seconds after `ray start` returns
+for _ in $(seq 60); do
+  $RAY job list --address "http://127.0.0.1:$DASH" >/dev/null 2>&1 && break
+  sleep 1
+done
+for attempt in 1 2 3 4 5; do
+  if out=$($RAY job submit --address "http://127.0.0.1:$DASH" -- "$ROOT/.venv/bin/structrl" train --checkpoint "$CKPT" "$@" 2>&1); then
+    printf '%s\n' "$out"; exit 0
+  fi
+  printf '%s\n' "$out"
+  grep -q "No available agent" <<<"$out" || exit 1
+  echo "job agent not ready (attempt $attempt); retrying" >&2
+  sleep 5
+done
+exit 1
