@@ -147,7 +147,10 @@ class Trainer:
         if address:
             ray.init(address=address, logging_level="WARNING")
         else:
-            ray.init(num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False, logging_level="WARNING")
+            # address="local": a new local instance, never a `ray start` cluster found on the machine
+            ray.init(
+                address="local", num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False, logging_level="WARNING"
+            )
         self._started_ray = True
 
     # -- lifecycle ---------------------------------------------------------------------------
