@@ -21,8 +21,10 @@ METHODS: dict[str, ExplorationSpec] = {
 @dataclass(frozen=True)
 class TaskPreset:
     max_episode_steps: int
-    reward_mode: str = "sparse"
-    segment_chunks: int = 16
+    # ManiSkill's normalised dense reward: on two CPU cores a sparse success signal is too rare
+    # for a learning curve within ~1e5 env steps; success is still what evaluation reports
+    reward_mode: str = "normalized_dense"
+    segment_chunks: int = 32
 
 
 TASKS: dict[str, TaskPreset] = {
@@ -30,7 +32,7 @@ TASKS: dict[str, TaskPreset] = {
     "PickCube-v1": TaskPreset(max_episode_steps=150),
     "StackCube-v1": TaskPreset(max_episode_steps=250),
     "PegInsertionSide-v1": TaskPreset(max_episode_steps=300),
-    "PlugCharger-v1": TaskPreset(max_episode_steps=300),
+    "PlugCharger-v1": TaskPreset(max_episode_steps=300, reward_mode="sparse"),  # no dense reward
 }
 
 

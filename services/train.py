@@ -42,7 +42,7 @@ class TrainConfig:
     sigma: float | None = None  # base noise level; None: the method preset's
     workers: int = 2
     segment_chunks: int | None = None  # chunks per pushed segment; None: the task preset's
-    segments_per_update: int = 4
+    segments_per_update: int = 8
     total_env_steps: int = 20_000
     max_iterations: int | None = None
     eval_every: int = 10  # iterations
@@ -50,7 +50,7 @@ class TrainConfig:
     eval_seed: int = 100_000
     checkpoint_every: int = 10
     max_episode_steps: int | None = None  # None: the task preset's
-    reward_mode: str | None = None  # None: the task preset's (sparse)
+    reward_mode: str | None = None  # None: the task preset's
     ppo: PPOConfig = field(default_factory=PPOConfig)
     max_staleness: int = 1
     seed: int = 0

@@ -25,12 +25,14 @@ class PPOConfig:
     value_clip: float | None = 0.2
     value_coef: float = 0.5
     epochs: int = 4
-    minibatch: int = 128
-    actor_lr: float = 3e-5
+    minibatch: int = 64
+    # the action-space log-prob is sharp at small sigma (d log p / d x0 ~ 1 / sigma^2): small
+    # actor steps, as in the paper's tables (5e-6 to 2e-5)
+    actor_lr: float = 5e-6
     value_lr: float = 3e-4
     noise_lr: float = 1e-4
     max_grad_norm: float = 1.0
-    critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
+    critic_warmup_updates: int = 3  # the first updates fit only the fresh value head
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
     use_regularizer: bool = True
