@@ -28,6 +28,8 @@ def main() -> None:
         cfg = json.loads((d / "config.json").read_text())
         evals = sorted((json.loads(x) for x in (d / "evals.jsonl").read_text().splitlines() if x.strip()),
                        key=lambda r: r["env_steps"])  # fmt: skip
+        if not evals:
+            continue
         ys = [e["success_at_end"] for e in evals]
         hit = next((e["env_steps"] for e in evals if e["success_at_end"] >= args.threshold), None)
         row = {"run": d.name, "method": cfg["method"], "seed": cfg["seed"], "evals": len(evals),
