@@ -25,7 +25,7 @@ for _ in $(seq 60); do
   $RAY job list --address "http://127.0.0.1:$DASH" >/dev/null 2>&1 && break
   sleep 1
 done
-for attempt in 1 2 3 4 5; do
+for attempt in $(seq 30); do
   if out=$($RAY job submit --address "http://127.0.0.1:$DASH" -- "$ROOT/.venv/bin/structrl" train --checkpoint "$CKPT" "$@" 2>&1); then
     printf '%s\n' "$out"; exit 0
   fi
