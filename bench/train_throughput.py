@@ -30,7 +30,7 @@ def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> float:
     torch.set_num_threads(1)
     tr = Trainer(TrainConfig(checkpoint=checkpoint))
     agent = Agent.from_checkpoint(checkpoint, tr.exploration).eval()
-    col = SegmentCollector(agent, ChunkedEnv(tr.env), worker_seed=0)
+    col = SegmentCollector(agent, ChunkedEnv(tr.train_env), worker_seed=0)
     col.collect(segment_chunks)  # warm-up
     done, t0 = 0, time.perf_counter()
     while done < env_steps:

@@ -17,7 +17,7 @@ import json
 import os
 import time
 from contextlib import ExitStack
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +122,9 @@ class Trainer:
             max_episode_steps=cfg.max_episode_steps or preset.max_episode_steps,
             reward_mode=cfg.reward_mode or preset.reward_mode,
         )  # fmt: skip
+        # rollouts with a dense reward run to the horizon (see EnvSpec.ignore_terminations);
+        # evaluation keeps the task's own episode end and reports success
+        self.train_env = replace(self.env, ignore_terminations="dense" in (self.env.reward_mode or ""))
         self.segment_chunks = cfg.segment_chunks or preset.segment_chunks
         self.exploration = method(cfg.method, cfg.sigma)
         self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
@@ -181,7 +184,7 @@ class Trainer:
         )
         ray.get(learner.state.remote())  # the first version is published before workers start
         worker_cfg = WorkerConfig(
-            checkpoint=cfg.checkpoint, env=self.env, exploration=self.exploration,
+            checkpoint=cfg.checkpoint, env=self.train_env, exploration=self.exploration,
             segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness, torch_threads=cfg.torch_threads,
         )  # fmt: skip
         # max_concurrency=2: `ping` answers while `run` collects (two threads in the actor)

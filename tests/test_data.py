@@ -139,3 +139,23 @@ def test_bad_demo_config():
         DemoConfig(task="Nope-v1")
     with pytest.raises(ValueError, match="num_demos"):
         DemoConfig(num_demos=0)
+
+
+def test_ignore_terminations_runs_past_success(pushcube_demos):
+    """With ignore_terminations the demo's success does not end the episode (dense-reward RL)."""
+    import json
+
+    from structrl.envs import ChunkedEnv, EnvSpec
+
+    meta = json.loads((pushcube_demos / "trajectory.json").read_text())
+    tr = load_demos(pushcube_demos).trajectories[0]
+    seed = meta["episodes"][0]["reset_kwargs"]["seed"]
+    with (
+        ChunkedEnv(EnvSpec(task="PushCube-v1")) as ends,
+        ChunkedEnv(EnvSpec(task="PushCube-v1", ignore_terminations=True)) as runs_on,
+    ):
+        ends.reset(seed)
+        runs_on.reset(seed)
+        a, b = ends.step_chunk(tr.actions), runs_on.step_chunk(tr.actions)
+    assert a.terminated[0] and a.success_once[0]
+    assert not b.done[0] and b.success_once[0] and b.steps[0] == len(tr.actions)

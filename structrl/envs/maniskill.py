@@ -44,6 +44,10 @@ class EnvSpec:
     max_episode_steps: int | None = None  # None: the task's horizon from TASK_HORIZONS
     image_size: int = 64
     reward_mode: str | None = None  # None: the task's default; else "sparse", "dense", "normalized_dense", "none"
+    # Run every episode to the horizon instead of ending it at success. With a dense reward this
+    # is what RL needs: ending at success would forfeit the (maximal) reward of the remaining
+    # steps, teaching the policy to avoid succeeding.
+    ignore_terminations: bool = False
 
     def __post_init__(self) -> None:
         if self.task not in TASK_HORIZONS:
@@ -200,10 +204,13 @@ class ChunkedEnv:
         n = self.spec.num_envs
         self._obs = self._convert_obs(obs)
         success = _np(info.get("success", np.zeros(n, bool))).reshape(n).astype(bool)
+        terminated = _np(terminated).reshape(n).astype(bool)
+        if self.spec.ignore_terminations:
+            terminated = np.zeros(n, bool)
         return (
             self._obs,
             _np(reward).reshape(n).astype(np.float32),
-            _np(terminated).reshape(n).astype(bool),
+            terminated,
             _np(truncated).reshape(n).astype(bool),
             success,
         )
