@@ -195,8 +195,8 @@ class ActionSpaceScheme(ExplorationScheme):
         steps = self.denoise_steps
         times = flow_times(steps)
         b = ctx.shape[0]
-        n = self._depth(generator)
         x = sample_noise(b, model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
+        n = self._depth(generator)
         states = [x]
         jump = self.config.inference == "jump" and n > 1
         last = steps - n if jump else steps
@@ -332,9 +332,10 @@ class FlowSDEScheme(ExplorationScheme):
         steps = self.denoise_steps
         times = flow_times(steps)
         b = ctx.shape[0]
+        # x1 first: with explore=False every scheme then decodes the same x1 from one generator
+        x = sample_noise(b, model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
         hi = steps - 1 if self.config.never_last else steps
         k_star = int(torch.randint(0, hi, (1,), generator=generator))
-        x = sample_noise(b, model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
         latent = target = sigma = None
         log_prob = torch.zeros(b, device=ctx.device)
         for k in range(steps):
