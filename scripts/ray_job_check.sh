@@ -10,6 +10,9 @@ shift
 RAY=.venv/bin/ray
 free_port() { .venv/bin/python -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
 GCS=$(free_port); DASH=$(free_port)
+# every port this cluster listens on is a free one: another Ray on the machine (a local
+# `ray.init()` of a training run, say) may hold the defaults, and the job agent then never comes up
+AGENT_HTTP=$(free_port); AGENT_GRPC=$(free_port); METRICS=$(free_port); RUNTIME_ENV=$(free_port); CLIENT=$(free_port)
 TMP=$(mktemp -d /tmp/structrl-ray.XXXXXX)
 # Stop only this cluster's processes (`ray stop` would stop every Ray on the machine): all of
 # them carry the temporary directory in their command lines.
@@ -19,6 +22,8 @@ cleanup() {
 }
 trap cleanup EXIT
 $RAY start --head --node-ip-address=127.0.0.1 --port="$GCS" --dashboard-host=127.0.0.1 --dashboard-port="$DASH" \
+  --dashboard-agent-listen-port="$AGENT_HTTP" --dashboard-agent-grpc-port="$AGENT_GRPC" \
+  --metrics-export-port="$METRICS" --runtime-env-agent-port="$RUNTIME_ENV" --ray-client-server-port="$CLIENT" \
   --num-cpus=2 --include-dashboard=true --temp-dir="$TMP" --disable-usage-stats >/dev/null
 # the job agent comes up a few seconds after `ray start` returns
 for _ in $(seq 60); do
