@@ -335,7 +335,8 @@ class FlowSDEScheme(ExplorationScheme):
         # x1 first: with explore=False every scheme then decodes the same x1 from one generator
         x = sample_noise(b, model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
         hi = steps - 1 if self.config.never_last else steps
-        k_star = int(torch.randint(0, hi, (1,), generator=generator))
+        # deterministic decoding draws nothing else, so its generator stays in step with the others'
+        k_star = int(torch.randint(0, hi, (1,), generator=generator)) if explore else 0
         latent = target = sigma = None
         log_prob = torch.zeros(b, device=ctx.device)
         for k in range(steps):
