@@ -289,6 +289,27 @@ def run_quickstart(cmd: QuickstartCmd) -> dict:
     return report
 
 
+def run_serve(cfg) -> None:
+    """Serve a policy over HTTP (POST /act, POST /transitions, /metrics); follows a run's weights."""
+    from services.inference.server import serve
+
+    serve(cfg)
+
+
+def run_client_demo_cmd(cmd) -> dict:
+    """Drive ManiSkill episodes through a running inference server."""
+    from services.client_demo import run_client_demo
+
+    return run_client_demo(cmd)
+
+
+# Configs whose import pulls in Ray, Redis or FastAPI are named here and imported on demand.
+LAZY_CONFIGS = {
+    "train": ("services.train", "TrainConfig"),
+    "serve": ("services.inference.server", "ServeConfig"),
+    "client-demo": ("services.client_demo", "ClientDemoCmd"),
+}
+
 COMMANDS = {
     "demos": (DemosCmd, run_demos),
     "sft": (SFTConfig, run_sft),
@@ -297,6 +318,8 @@ COMMANDS = {
     "train": (None, run_train),
     "plot": (PlotCmd, run_plot),
     "quickstart": (QuickstartCmd, run_quickstart),
+    "serve": (None, run_serve),
+    "client-demo": (None, run_client_demo_cmd),
 }
 
 
@@ -317,10 +340,11 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {name:12s} {doc.strip().splitlines()[0] if doc.strip() else ''}")
         return
     cls, fn = COMMANDS[argv[0]]
-    if cls is None:  # configs whose import pulls in Ray and Redis are loaded on demand
-        from services.train import TrainConfig
+    if cls is None:
+        import importlib
 
-        cls = TrainConfig
+        module, name = LAZY_CONFIGS[argv[0]]
+        cls = getattr(importlib.import_module(module), name)
     try:
         fn(tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}"))
     except ValueError as e:

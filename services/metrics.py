@@ -101,3 +101,66 @@ class LearnerMetrics:
             ),
             stats={k: Gauge(f"structrl_learner_{k}", f"PPO diagnostic {k}", registry=r) for k in LEARNER_GAUGES},
         )
+
+
+LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5)
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128, 256)
+
+
+@dataclass
+class InferenceMetrics:
+    registry: CollectorRegistry
+    requests: Counter  # labels: endpoint, status
+    latency: Histogram  # labels: endpoint
+    batch_rows: Histogram
+    queue_wait: Histogram
+    model_seconds: Histogram
+    model_calls: Counter
+    policy_version: Gauge
+    weight_swaps: Counter
+    weight_errors: Counter
+    redis_up: Gauge
+    transitions_accepted: Counter  # labels: buffer
+    transitions_duplicate: Counter
+    transitions_rejected: Counter  # labels: reason
+
+    @classmethod
+    def create(cls) -> InferenceMetrics:
+        r = CollectorRegistry()
+        return cls(
+            registry=r,
+            requests=Counter(
+                "structrl_inference_requests", "HTTP requests by endpoint, status", ["endpoint", "status"], registry=r
+            ),
+            latency=Histogram(
+                "structrl_inference_request_seconds", "Request latency in the server", ["endpoint"],
+                buckets=LATENCY_BUCKETS, registry=r,
+            ),
+            batch_rows=Histogram(
+                "structrl_inference_batch_rows", "Observation rows per model forward", buckets=BATCH_BUCKETS, registry=r
+            ),
+            queue_wait=Histogram(
+                "structrl_inference_queue_wait_seconds", "Time an /act request waited for its batch",
+                buckets=LATENCY_BUCKETS, registry=r,
+            ),
+            model_seconds=Histogram(
+                "structrl_inference_model_seconds", "Time of one model call", buckets=LATENCY_BUCKETS, registry=r
+            ),
+            model_calls=Counter("structrl_inference_model_calls", "Model forward passes", registry=r),
+            policy_version=Gauge("structrl_inference_policy_version", "Policy version being served", registry=r),
+            weight_swaps=Counter("structrl_inference_weight_swaps", "Weight versions swapped in", registry=r),
+            weight_errors=Counter(
+                "structrl_inference_weight_errors", "Weight loads that failed (kept the old version)", registry=r
+            ),
+            redis_up=Gauge("structrl_inference_redis_up", "1 if the last Redis call succeeded", registry=r),
+            transitions_accepted=Counter(
+                "structrl_inference_transitions_accepted", "Transitions written to a replay buffer", ["buffer"],
+                registry=r,
+            ),
+            transitions_duplicate=Counter(
+                "structrl_inference_transitions_duplicate", "Transitions skipped as already ingested", registry=r
+            ),
+            transitions_rejected=Counter(
+                "structrl_inference_transitions_rejected", "Transitions rejected", ["reason"], registry=r
+            ),
+        )  # fmt: skip

@@ -26,7 +26,7 @@ from structrl.checkpoint import (
 from structrl.data.normalize import NormStats
 from structrl.exploration import ExplorationScheme, Sampled, make_scheme
 from structrl.models.base import Observation
-from structrl.models.state_flow import TransformerFlow
+from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 from structrl.models.value import ValueHead
 
 
@@ -79,6 +79,18 @@ class Agent(nn.Module):
         if extras and saved == exploration.to_dict():
             agent.load_tensors({**{f"model.{k}": v for k, v in decoder.items()}, **extras})
         return agent
+
+    @classmethod
+    def from_config(cls, config: dict) -> Agent:
+        """An agent with fresh weights from `config_dict()` output (e.g. a weight store's config)."""
+        try:
+            model = TransformerFlow(FlowModelConfig(**config["model"]))
+            policy = PolicyConfig(**config["policy"])
+            stats = NormStats.from_dict(config["stats"])
+            exploration = ExplorationSpec.from_dict(config["exploration"])
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"not an agent config (model, policy, stats, exploration): {e!r}") from None
+        return cls(model, stats, policy, exploration)
 
     # -- tensors ---------------------------------------------------------------------------
     def tensors(self) -> dict[str, torch.Tensor]:

@@ -10,10 +10,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from structrl.envs.maniskill import ChunkedEnv, EnvSpec
+from structrl.envs.maniskill import ChunkedEnv, ChunkResult, EnvSpec
 
 # A policy maps a numpy observation dict and a per-episode torch generator to a [1, C, D] chunk.
 ActFn = Callable[[dict[str, np.ndarray], torch.Generator], np.ndarray]
+# Called after every chunk with (observation before, executed chunk, the env's ChunkResult).
+ChunkFn = Callable[[dict[str, np.ndarray], np.ndarray, ChunkResult], None]
+
+
+def per_chunk_seeds(act: Callable[[dict[str, np.ndarray], int], np.ndarray]) -> ActFn:
+    """An ActFn that hands `act` one integer seed per chunk, drawn from the episode's generator.
+
+    A policy behind an API takes seeds, not generators: wrapping the in-process policy and the
+    remote one the same way gives both the same noise, chunk by chunk.
+    """
+    return lambda obs, gen: act(obs, int(torch.randint(0, 2**62, (1,), generator=gen)))
 
 
 @dataclass
@@ -45,7 +56,12 @@ class EvalReport:
 
 
 def run_episode(
-    env: ChunkedEnv, act: ActFn, seed: int, *, frames: list[np.ndarray] | None = None
+    env: ChunkedEnv,
+    act: ActFn,
+    seed: int,
+    *,
+    frames: list[np.ndarray] | None = None,
+    on_chunk: ChunkFn | None = None,
 ) -> tuple[EpisodeResult, float]:
     """One episode from reset(seed) to termination or truncation; returns (result, policy seconds)."""
     obs = env.reset(seed)
@@ -62,6 +78,8 @@ def run_episode(
         chunk = act(obs, gen)
         policy_s += time.perf_counter() - t0
         res = env.step_chunk(chunk)
+        if on_chunk is not None:
+            on_chunk(obs, chunk, res)
         obs = res.obs
         steps += int(res.steps[0])
         reward += float(res.reward[0])
@@ -82,6 +100,7 @@ def evaluate(
     video_dir: str | Path | None = None,
     num_videos: int = 0,
     on_episode: Callable[[EpisodeResult], None] | None = None,
+    on_chunk: ChunkFn | None = None,
 ) -> EvalReport:
     """Run one episode per seed. Videos of the first `num_videos` episodes are rendered
     through the env's render camera (Vulkan / lavapipe on a CPU machine)."""
@@ -93,7 +112,7 @@ def evaluate(
     with ChunkedEnv(spec, render=render) as env:
         for i, seed in enumerate(seeds):
             frames: list[np.ndarray] | None = [] if render and i < num_videos else None
-            res, p = run_episode(env, act, seed, frames=frames)
+            res, p = run_episode(env, act, seed, frames=frames, on_chunk=on_chunk)
             policy_s += p
             results.append(res)
             if frames:

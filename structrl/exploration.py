@@ -35,6 +35,7 @@ from structrl.noise import (
     structured_entropy,
     structured_log_prob,
 )
+from structrl.rng import Generator, randint, randn
 
 
 @dataclass
@@ -87,9 +88,12 @@ class ExplorationScheme(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def sample(
-        self, model: FlowModel, ctx: torch.Tensor, generator: torch.Generator | None = None, *, explore: bool = True
+        self, model: FlowModel, ctx: torch.Tensor, generator: Generator = None, *, explore: bool = True
     ) -> Sampled:
-        """Sample executed chunks; explore=False returns the deterministic (noise-free) chunk."""
+        """Sample executed chunks; explore=False returns the deterministic (noise-free) chunk.
+
+        `generator` may be a `RowGenerators` when `row_separable` is True.
+        """
 
     @abc.abstractmethod
     def evaluate(self, model: FlowModel, ctx: torch.Tensor, sampled: Sampled) -> Evaluated:
@@ -97,6 +101,10 @@ class ExplorationScheme(nn.Module, abc.ABC):
 
     def log_prob(self, model: FlowModel, ctx: torch.Tensor, sampled: Sampled) -> torch.Tensor:
         return self.evaluate(model, ctx, sampled).log_prob
+
+    def row_separable(self, *, explore: bool) -> bool:
+        """Whether `sample` draws only per-row noise (so it accepts `RowGenerators`)."""
+        return True
 
 
 def _full_like_index(batch: int, value: int, device) -> torch.Tensor:
@@ -186,9 +194,12 @@ class ActionSpaceScheme(ExplorationScheme):
     def _log_prob(self, delta, sigma, rho) -> torch.Tensor:
         return gaussian_log_prob(delta, sigma) if rho is None else structured_log_prob(delta, sigma, rho)
 
-    def _depth(self, generator: torch.Generator | None) -> int:
+    def row_separable(self, *, explore: bool) -> bool:
+        return not self.config.random_depth  # a random depth is one draw for the whole batch
+
+    def _depth(self, generator: Generator) -> int:
         if self.config.random_depth:
-            return int(torch.randint(1, self.denoise_steps + 1, (1,), generator=generator))
+            return randint(1, self.denoise_steps + 1, generator)
         return self.config.replay_depth
 
     def sample(self, model, ctx, generator=None, *, explore=True) -> Sampled:
@@ -212,7 +223,7 @@ class ActionSpaceScheme(ExplorationScheme):
             delta = (
                 ar1_sample(sigma, rho, generator)
                 if rho is not None
-                else sigma * torch.randn(sigma.shape, generator=generator, dtype=sigma.dtype, device=sigma.device)
+                else sigma * randn(sigma.shape, generator, dtype=sigma.dtype, device=sigma.device)
             )
         else:
             delta = torch.zeros_like(clean)
@@ -325,6 +336,9 @@ class FlowSDEScheme(ExplorationScheme):
         mult = self.noise.multiplier(h)  # group-aware multipliers, sigma_base unused in-chain
         return mean, std * mult, self.noise.rho()
 
+    def row_separable(self, *, explore: bool) -> bool:
+        return not explore  # the stochastic step is one draw for the whole batch
+
     def _score(self, diff, sigma, rho):
         return gaussian_log_prob(diff, sigma) if rho is None else structured_log_prob(diff, sigma, rho)
 
@@ -336,7 +350,7 @@ class FlowSDEScheme(ExplorationScheme):
         x = sample_noise(b, model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
         hi = steps - 1 if self.config.never_last else steps
         # deterministic decoding draws nothing else, so its generator stays in step with the others'
-        k_star = int(torch.randint(0, hi, (1,), generator=generator)) if explore else 0
+        k_star = randint(0, hi, generator) if explore else 0
         latent = target = sigma = None
         log_prob = torch.zeros(b, device=ctx.device)
         for k in range(steps):
@@ -344,7 +358,7 @@ class FlowSDEScheme(ExplorationScheme):
                 latent = x
                 mean, sigma, rho = self._transition(model, x, k, ctx)
                 if rho is None:
-                    diff = sigma * torch.randn(sigma.shape, generator=generator, dtype=x.dtype, device=x.device)
+                    diff = sigma * randn(sigma.shape, generator, dtype=x.dtype, device=x.device)
                 else:
                     diff = ar1_sample(sigma, rho, generator)
                 x = target = mean + diff
@@ -420,7 +434,7 @@ class FlowNoiseScheme(ExplorationScheme):
         for k in range(steps):
             mean, std = self._step(model, x, k, ctx)
             if explore:
-                diff = std * torch.randn(std.shape, generator=generator, dtype=x.dtype, device=x.device)
+                diff = std * randn(std.shape, generator, dtype=x.dtype, device=x.device)
                 log_prob = log_prob + gaussian_log_prob(diff, std)
                 x = mean + diff
                 sigma = std

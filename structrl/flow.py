@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from structrl.models.base import FlowModel
+from structrl.rng import Generator, randn
 
 
 @dataclass
@@ -79,11 +80,11 @@ def sample_noise(
     chunk_size: int,
     action_dim: int,
     *,
-    generator: torch.Generator | None = None,
+    generator: Generator = None,
     device: torch.device | str = "cpu",
 ) -> torch.Tensor:
     """x1 ~ N(0, I) of shape [B, C, D]."""
-    return torch.randn(batch, chunk_size, action_dim, generator=generator, device=device)
+    return randn((batch, chunk_size, action_dim), generator, device=device)
 
 
 def euler_sample(
@@ -92,7 +93,7 @@ def euler_sample(
     steps: int,
     *,
     x1: torch.Tensor | None = None,
-    generator: torch.Generator | None = None,
+    generator: Generator = None,
 ) -> FlowTrace:
     """The deterministic ODE from x1 (drawn when not given) to the clean chunk."""
     if x1 is None:

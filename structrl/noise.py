@@ -20,6 +20,7 @@ import torch
 from torch import nn
 
 from structrl.envs.groups import GROUP_NAMES, ActionGroups
+from structrl.rng import Generator, randn
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -50,13 +51,13 @@ def _check_chunk(name: str, x: torch.Tensor) -> None:
 
 
 # ---------------------------------------------------------------------------- pure functions
-def ar1_sample(sigma: torch.Tensor, rho: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+def ar1_sample(sigma: torch.Tensor, rho: torch.Tensor, generator: Generator = None) -> torch.Tensor:
     """Delta [B, C, D] = sigma * eps with eps AR(1) along C (coefficient rho [D], unit variance)."""
     _check_chunk("sigma", sigma)
     _check_sigma(sigma)
     rho = torch.as_tensor(rho, dtype=sigma.dtype, device=sigma.device)
     _check_rho(rho, sigma.shape[-1])
-    zeta = torch.randn(sigma.shape, generator=generator, dtype=sigma.dtype, device=sigma.device)
+    zeta = randn(sigma.shape, generator, dtype=sigma.dtype, device=sigma.device)
     eps = ar1_filter(zeta, rho)
     return sigma * eps
 

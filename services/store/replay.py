@@ -22,39 +22,49 @@ import numpy as np
 import redis
 
 from services.store.keys import check_name, key
-from services.store.serialize import DTYPES, pack_arrays, unpack_arrays
+from services.store.serialize import pack_arrays, unpack_arrays
+from structrl.wire import DTYPES
 
 # KEYS: inserts, schema, ids, slot_ids, capacity. ARGV: capacity, schema JSON, slot key prefix,
-# transition id ('' for none), records... Returns {1, inserts}, {0, 0} (id already ingested),
-# {-1, stored schema} or {-2, stored capacity}.
+# k (0, or one id per record), k ids, then the records. Returns {1, inserts, flag per record}
+# (flag 0: that id was already ingested, nothing written for it), {-1, stored schema} or
+# {-2, stored capacity}. A repeated id inside one call is written once.
 _ADD_LUA = """
 local cap = tonumber(ARGV[1])
 local stored_cap = redis.call('GET', KEYS[5])
 if stored_cap and tonumber(stored_cap) ~= cap then return {-2, stored_cap} end
 local schema = redis.call('GET', KEYS[2])
 if schema and schema ~= ARGV[2] then return {-1, schema} end
-local tid = ARGV[4]
-if tid ~= '' and redis.call('HEXISTS', KEYS[3], tid) == 1 then return {0, 0} end
 if not schema then redis.call('SET', KEYS[2], ARGV[2]) end
 if not stored_cap then redis.call('SET', KEYS[5], cap) end
+local k = tonumber(ARGV[4])
+local first = 5 + k
 local n = tonumber(redis.call('GET', KEYS[1]) or '0')
-local slot = 0
-for i = 5, #ARGV do
-  n = redis.call('INCR', KEYS[1])
-  slot = (n - 1) % cap
-  -- An overwritten slot forgets its id, which keeps the id index bounded by the capacity.
-  local old = redis.call('HGET', KEYS[4], slot)
-  if old then
-    redis.call('HDEL', KEYS[3], old)
-    redis.call('HDEL', KEYS[4], slot)
+local out = {1, 0}
+for i = first, #ARGV do
+  local tid = nil
+  if k > 0 then tid = ARGV[5 + i - first] end
+  if tid and redis.call('HEXISTS', KEYS[3], tid) == 1 then
+    out[#out + 1] = 0
+  else
+    n = redis.call('INCR', KEYS[1])
+    local slot = (n - 1) % cap
+    -- An overwritten slot forgets its id, which keeps the id index bounded by the capacity.
+    local old = redis.call('HGET', KEYS[4], slot)
+    if old then
+      redis.call('HDEL', KEYS[3], old)
+      redis.call('HDEL', KEYS[4], slot)
+    end
+    redis.call('SET', ARGV[3] .. slot, ARGV[i])
+    if tid then
+      redis.call('HSET', KEYS[3], tid, slot)
+      redis.call('HSET', KEYS[4], slot, tid)
+    end
+    out[#out + 1] = 1
   end
-  redis.call('SET', ARGV[3] .. slot, ARGV[i])
 end
-if tid ~= '' then
-  redis.call('HSET', KEYS[3], tid, slot)
-  redis.call('HSET', KEYS[4], slot, tid)
-end
-return {1, n}
+out[2] = n
+return out
 """
 
 Schema = dict[str, tuple[str, tuple[int, ...]]]  # field -> (dtype name, per-transition shape)
@@ -127,18 +137,20 @@ class ReplayBuffer:
         if stored is not None and stored != schema:
             raise ValueError(f"replay buffer {self.name!r}: {_describe_mismatch(schema, stored)}")
 
-    def _write(self, schema: Schema, records: list[bytes], transition_id: str) -> tuple[int, int]:
+    def _write(self, schema: Schema, records: list[bytes], ids: list[str]) -> tuple[int, list[bool]]:
+        """One atomic script call; returns (inserts afterwards, written flag per record)."""
         self._check(schema)
         text = _schema_json(schema)
-        status, value = self._add(
-            keys=self._keys, args=[self.capacity, text, f"{self._prefix}:slot:", transition_id, *records]
+        reply = self._add(
+            keys=self._keys, args=[self.capacity, text, f"{self._prefix}:slot:", len(ids), *ids, *records]
         )
+        status, value = reply[0], reply[1]
         if status == -1:  # another writer fixed a different schema first
             self._schema = _schema_from_json(value)
             raise ValueError(f"replay buffer {self.name!r}: {_describe_mismatch(schema, self._schema)}")
         if status == -2:
             raise ValueError(f"replay buffer {self.name!r} was created with capacity {int(value)}, not {self.capacity}")
-        return status, value
+        return int(value), [bool(f) for f in reply[2:]]
 
     def add(self, transitions: dict[str, np.ndarray]) -> int:
         """Append transitions (leading axis = transitions); return the insert counter afterwards.
@@ -147,6 +159,15 @@ class ReplayBuffer:
         must match the buffer's (fixed by the first add). On any mismatch ValueError names the
         field and nothing is written.
         """
+        arrays, n = self._batched(transitions)
+        schema = self._schema_of(arrays, batched=True)
+        if n == 0:
+            self._check(schema)
+            return self.inserts()
+        return self._add_records(schema, arrays, n, None)[0]
+
+    @staticmethod
+    def _batched(transitions: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], int]:
         if not transitions:
             raise ValueError("transitions must hold at least one field")
         arrays = {k: np.asarray(v) for k, v in transitions.items()}
@@ -157,17 +178,41 @@ class ReplayBuffer:
                 raise ValueError(f"field {k!r}: a 0-d array has no leading transition axis")
             if length != n:
                 raise ValueError(f"field {k!r}: {length} transitions, but {next(iter(lengths))!r} has {n}")
+        return arrays, n
+
+    def add_many_idempotent(self, transition_ids: list[str], transitions: dict[str, np.ndarray]) -> list[bool]:
+        """Add a batch (leading axis = transitions) keyed by one id each; returns which were new.
+
+        A transition whose id was already ingested (or repeats an earlier id of the batch) is
+        skipped. Validation happens before anything is written, so a ValueError writes nothing.
+        A batch within `max_call_bytes` is one atomic script call; a larger one is split, and a
+        failure between calls leaves a prefix written, which a retry with the same ids completes.
+        """
+        arrays, n = self._batched(transitions)
+        if len(transition_ids) != n:
+            raise ValueError(f"{len(transition_ids)} transition ids for {n} transitions")
+        for tid in transition_ids:
+            if not isinstance(tid, str) or not tid:
+                raise ValueError(f"transition ids must be non-empty str, got {tid!r}")
         schema = self._schema_of(arrays, batched=True)
         if n == 0:
             self._check(schema)
-            return self.inserts()
+            return []
+        return self._add_records(schema, arrays, n, list(transition_ids))[1]
+
+    def _add_records(
+        self, schema: Schema, arrays: dict[str, np.ndarray], n: int, ids: list[str] | None
+    ) -> tuple[int, list[bool]]:
         records = [pack_arrays({k: a[i] for k, a in arrays.items()}) for i in range(n)]
         # Several script calls for a large batch keep each command well under Redis's query
         # buffer limit; every call carries the same, already validated schema.
-        inserts = 0
+        inserts, flags, start = 0, [], 0
         for group in _groups(records, max_bytes=self.max_call_bytes):
-            inserts = int(self._write(schema, group, "")[1])
-        return inserts
+            group_ids = [] if ids is None else ids[start : start + len(group)]
+            inserts, written = self._write(schema, group, group_ids)
+            flags += written
+            start += len(group)
+        return inserts, flags
 
     def add_idempotent(self, transition_id: str, transition: dict[str, np.ndarray]) -> bool:
         """Add one transition (no leading axis) unless `transition_id` was already ingested.
@@ -181,8 +226,7 @@ class ReplayBuffer:
             raise ValueError("transition must hold at least one field")
         arrays = {k: np.asarray(v) for k, v in transition.items()}
         schema = self._schema_of(arrays, batched=False)
-        status, _ = self._write(schema, [pack_arrays(arrays)], transition_id)
-        return status == 1
+        return self._write(schema, [pack_arrays(arrays)], [transition_id])[1][0]
 
     @staticmethod
     def _schema_of(arrays: dict[str, np.ndarray], *, batched: bool) -> Schema:

@@ -36,3 +36,13 @@ def other_client(redis_url: str, redis_client: redis.Redis) -> Iterator[redis.Re
         yield client
     finally:
         client.close()
+
+
+@pytest.fixture(scope="session")
+def sft_checkpoint(tmp_path_factory, pushcube_demos) -> str:
+    """A tiny PushCube-v1 policy trained for a few steps on real demos."""
+    from structrl.sft import ModelSize, SFTConfig, train_sft
+
+    out = tmp_path_factory.mktemp("sft")
+    return str(train_sft(SFTConfig(demos=str(pushcube_demos), out_dir=str(out), steps=5, batch_size=16,
+                                   model=ModelSize(width=32, depth=1, heads=2))))  # fmt: skip

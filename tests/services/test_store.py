@@ -30,7 +30,7 @@ from services.store import (
     unpack_tensors,
 )
 from services.store.local_redis import free_port
-from services.store.serialize import DTYPES
+from structrl.wire import DTYPES
 
 # -- serialisation ----------------------------------------------------------------------------
 

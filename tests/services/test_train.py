@@ -18,15 +18,6 @@ from structrl.envs import ChunkedEnv, EnvSpec
 
 
 @pytest.fixture(scope="module")
-def sft_checkpoint(tmp_path_factory, pushcube_demos):
-    from structrl.sft import ModelSize, SFTConfig, train_sft
-
-    out = tmp_path_factory.mktemp("sft")
-    return str(train_sft(SFTConfig(demos=str(pushcube_demos), out_dir=str(out), steps=5, batch_size=16,
-                                   model=ModelSize(width=32, depth=1, heads=2))))  # fmt: skip
-
-
-@pytest.fixture(scope="module")
 def ray_local():
     import ray
 

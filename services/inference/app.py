@@ -1,0 +1,274 @@
+"""The FastAPI app: POST /act, POST /transitions, GET /v1/policy, /healthz, /readyz, /metrics.
+
+`create_app` takes its collaborators (engine, replay sink, weight follower, metrics) and owns
+no globals. Bodies are JSON or msgpack (`Content-Type`); responses follow `Accept`, else the
+request's format. Client mistakes become 4xx with a message naming the field (see `schema`);
+an unexpected server fault is a 500 that names no client field.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import time
+from contextlib import asynccontextmanager
+from dataclasses import dataclass
+
+import numpy as np
+import redis
+from fastapi import FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from services.inference.batcher import DynamicBatcher
+from services.inference.engine import ActResult, PolicyEngine
+from services.inference.follower import Health, WeightFollower
+from services.inference.ingest import TransitionSink
+from services.inference.openapi import act_openapi, transitions_openapi
+from services.inference.schema import JSON, MSGPACK, RequestError, decode_body, media_type, parse_act, parse_transitions
+from services.metrics import InferenceMetrics
+from services.store import WeightStore
+from structrl.wire import packb
+
+log = logging.getLogger("structrl.inference")
+
+OPEN_PATHS = frozenset(("/healthz", "/readyz"))  # reachable without the token (probes)
+ROUTES = frozenset(("/act", "/transitions", "/v1/policy", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json"))
+
+
+@dataclass(frozen=True)
+class AppConfig:
+    max_batch_rows: int = 64  # observation rows per model call (and per /act request)
+    max_wait_ms: float = 0.0  # extra wait for a batch to fill (0: only what queued meanwhile)
+    max_body_bytes: int = 16 << 20
+    max_transitions: int = 4096  # per /transitions request
+    api_token: str | None = None  # bearer token required on every non-probe endpoint
+
+    def __post_init__(self) -> None:
+        if self.max_batch_rows < 1 or self.max_wait_ms < 0 or self.max_body_bytes < 1 or self.max_transitions < 1:
+            raise ValueError("max_batch_rows, max_body_bytes, max_transitions must be >= 1 and max_wait_ms >= 0")
+        if self.api_token is not None and not self.api_token:
+            raise ValueError("api_token must be non-empty when set")
+
+
+class _Guard:
+    """ASGI middleware: bearer-token auth, and request counts / latency by endpoint and status."""
+
+    def __init__(self, app, *, token: str | None, metrics: InferenceMetrics) -> None:
+        self.app = app
+        self.token = None if token is None else f"Bearer {token}".encode()
+        self.metrics = metrics
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope["path"]
+        endpoint = path if path in ROUTES else "other"  # bounded label values
+        t0 = time.perf_counter()
+        status = 500
+
+        async def send_status(message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            if self.token is not None and path not in OPEN_PATHS and not self._authorized(scope):
+                response = JSONResponse(
+                    {"detail": "missing or wrong bearer token", "field": "Authorization"},
+                    status_code=401, headers={"WWW-Authenticate": "Bearer"},
+                )  # fmt: skip
+                await response(scope, receive, send_status)
+                return
+            await self.app(scope, receive, send_status)
+        finally:
+            self.metrics.requests.labels(endpoint, str(status)).inc()
+            self.metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
+
+    def _authorized(self, scope) -> bool:
+        got = next((v for k, v in scope["headers"] if k == b"authorization"), b"")
+        return hmac.compare_digest(got, self.token)
+
+
+async def read_body(request: Request, limit: int) -> bytes:
+    """The body, refusing (413) anything over `limit` bytes before reading it all."""
+    declared = request.headers.get("content-length")
+    if declared is not None and declared.isdigit() and int(declared) > limit:
+        raise RequestError(413, "body", f"{declared} bytes exceed the limit of {limit}")
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise RequestError(413, "body", f"more than the limit of {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _respond(payload: dict, request: Request, kind: str) -> Response:
+    accept = request.headers.get("accept", "")
+    if "msgpack" in accept or (kind == MSGPACK and "json" not in accept):
+        return Response(packb(payload), media_type=MSGPACK)
+    return Response(json.dumps(_jsonable(payload)), media_type=JSON)
+
+
+def _jsonable(obj):
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    return obj
+
+
+def _act_payload(result: ActResult, *, batched: bool, explore: bool, seed: int | None) -> dict:
+    one = (lambda x: x) if batched else (lambda x: x[0])
+    arrays = result.policy_arrays
+    payload = {
+        "action": one(result.action),
+        "clean_action": one(result.clean_action),
+        "latent": one(arrays["latent"]),
+        "latent_index": one(arrays["latent_index"]),
+        "log_prob": one(arrays["log_prob"]),
+        "policy_version": result.version,
+        "explore": explore,
+        "seed": seed,
+    }
+    for extra in ("target", "chain"):  # what in-chain schemes need to be scored later
+        if extra in arrays:
+            payload[extra] = one(arrays[extra])
+    return payload
+
+
+def create_app(
+    engine: PolicyEngine,
+    *,
+    config: AppConfig,
+    metrics: InferenceMetrics,
+    health: Health | None = None,
+    sink: TransitionSink | None = None,
+    weights: WeightStore | None = None,
+    follower: WeightFollower | None = None,
+) -> FastAPI:
+    """The app for `engine`. `sink` enables /transitions; `follower` keeps the weights current."""
+    health = health or Health()
+    calls_seen = 0
+
+    def on_batch(rows: int, seconds: float) -> None:
+        nonlocal calls_seen
+        metrics.batch_rows.observe(rows)
+        metrics.model_seconds.observe(seconds)
+        metrics.model_calls.inc(engine.model_calls - calls_seen)
+        calls_seen = engine.model_calls
+
+    batcher = DynamicBatcher(engine.act, max_rows=config.max_batch_rows, max_wait_s=config.max_wait_ms / 1000,
+                             on_batch=on_batch)  # fmt: skip
+    metrics.policy_version.set(engine.version)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await batcher.start()
+        if follower is not None:
+            follower.start()
+        try:
+            yield
+        finally:
+            if follower is not None:
+                follower.stop()
+            await batcher.stop()
+
+    app = FastAPI(
+        title="StructRL inference server",
+        version="1",
+        description="Noisy action chunks from a flow policy (POST /act) and chunk-transition ingest "
+        "(POST /transitions). Bodies are JSON or application/msgpack with numpy arrays as raw buffers.",
+        lifespan=lifespan,
+    )
+    app.state.engine, app.state.batcher, app.state.health = engine, batcher, health
+
+    @app.exception_handler(RequestError)
+    async def _client_error(request: Request, exc: RequestError) -> JSONResponse:
+        if request.url.path == "/transitions":
+            metrics.transitions_rejected.labels("too_large" if exc.status == 413 else "invalid").inc()
+        return JSONResponse(exc.body(), status_code=exc.status)
+
+    @app.post("/act", openapi_extra=act_openapi(engine.spec), summary="A (noisy) action chunk for an observation")
+    async def act(request: Request) -> Response:
+        t0 = time.perf_counter()
+        kind = media_type(request.headers.get("content-type"))
+        body = decode_body(await read_body(request, config.max_body_bytes), kind)
+        req = parse_act(body, engine.spec, max_rows=config.max_batch_rows)
+        result, info = await batcher.submit(req, req.rows)
+        metrics.queue_wait.observe(info.queue_s)
+        payload = _act_payload(result, batched=req.batched, explore=req.explore, seed=req.seed)
+        if "request_id" in body:
+            payload["request_id"] = body["request_id"]
+        payload["server_timing"] = {
+            "queue_ms": 1e3 * info.queue_s, "model_ms": 1e3 * result.model_s, "batch_rows": result.batch_rows,
+            "batch_requests": info.batch_requests, "total_ms": 1e3 * (time.perf_counter() - t0),
+        }  # fmt: skip
+        return _respond(payload, request, kind)
+
+    @app.post("/transitions", openapi_extra=transitions_openapi(engine.spec), summary="Ingest chunk transitions")
+    async def transitions(request: Request) -> Response:
+        if sink is None:
+            raise RequestError(404, "", "this server has no replay store (start it with a Redis)")
+        kind = media_type(request.headers.get("content-type"))
+        raw = await read_body(request, config.max_body_bytes)
+        body = await run_in_threadpool(decode_body, raw, kind)
+        fields, ids = await run_in_threadpool(parse_transitions, body, engine.spec, max_rows=config.max_transitions)
+        try:
+            await run_in_threadpool(_check_versions, fields["policy_version"])
+            result = await run_in_threadpool(sink.write, fields, ids)
+        except (redis.RedisError, OSError) as e:
+            health.redis_failed(e)
+            metrics.redis_up.set(0)
+            metrics.transitions_rejected.labels("store_unavailable").inc(len(fields["action"]))
+            return JSONResponse({"detail": f"replay store unavailable, retry: {e}", "field": ""}, status_code=503)
+        health.redis_succeeded()
+        metrics.redis_up.set(1)
+        metrics.transitions_accepted.labels("online").inc(result.accepted)
+        metrics.transitions_accepted.labels("demo").inc(result.demo_accepted)
+        metrics.transitions_duplicate.inc(result.duplicates)
+        return _respond(result.to_dict(), request, kind)
+
+    def _check_versions(versions: np.ndarray) -> None:
+        known = None
+        for v in sorted(set(versions.tolist()) - {-1}):
+            if engine.served(v):
+                continue
+            if known is None:  # a Redis error here is a 503: the version cannot be checked now
+                known = set(weights.versions()) if weights is not None else set()
+            if v not in known:
+                metrics.transitions_rejected.labels("unknown_version").inc(len(versions))
+                raise RequestError(
+                    422, "policy_version", f"version {v} was never served and is not in the weight store"
+                )
+
+    @app.get("/v1/policy", summary="The served policy: shapes, action groups, exploration, version")
+    async def policy() -> dict:
+        return engine.describe()
+
+    @app.get("/healthz", summary="Liveness: the process answers")
+    async def healthz() -> dict:
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="Readiness: weights loaded; 'degraded' while Redis is unreachable")
+    async def readyz() -> dict:
+        reasons = []
+        if not health.redis_ok:
+            reasons.append(f"redis unreachable, serving version {engine.version}: {health.redis_error}")
+        if health.weights_error:
+            reasons.append(f"newest weights rejected: {health.weights_error}")
+        return {"status": "degraded" if reasons else "ready", "version": engine.version, "reasons": reasons}
+
+    @app.get("/metrics", summary="Prometheus metrics")
+    async def prometheus() -> Response:
+        metrics.redis_up.set(1 if health.redis_ok else 0)
+        metrics.policy_version.set(engine.version)
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    app.add_middleware(_Guard, token=config.api_token, metrics=metrics)
+    return app

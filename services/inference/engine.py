@@ -1,0 +1,176 @@
+"""The model side of the inference server: one batched forward for many requests, and weight swaps.
+
+`PolicyEngine.act` runs in the server's single model thread. It groups a batch's requests by
+their explore flag (one forward each) and draws every request's randomness from its own
+generator (`structrl.rng.RowGenerators`), so a request with a seed gets exactly the chunk it
+would get alone, however it was batched. For schemes whose draws are not per row (Flow-SDE's
+stochastic step) a seeded request runs as its own forward.
+
+Weights swap between batches: `install` loads new tensors into a spare agent while the active
+one keeps serving, then exchanges the two under the lock a batch holds for its whole forward,
+so no batch ever mixes versions and every result carries the version that produced it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from services.inference.schema import ActRequest, PolicySpec
+from structrl.agent import Agent
+from structrl.models.base import Observation
+from structrl.rng import RowGenerators
+
+
+@dataclass
+class ActResult:
+    """One request's share of a batch: arrays with the request's rows ([B, ...])."""
+
+    action: np.ndarray  # [B, C, D] executed chunk in env units (unclipped)
+    clean_action: np.ndarray  # [B, C, D] the noise-free chunk in env units
+    policy_arrays: dict[str, np.ndarray]  # Sampled tensors in the policy's action space
+    version: int
+    batch_rows: int  # rows in the forward pass that produced this result
+    model_s: float
+
+
+class WeightMismatchError(ValueError):
+    """New weights whose architecture differs from the served policy's."""
+
+
+def policy_spec(agent: Agent) -> PolicySpec:
+    cfg = agent.model.config
+    return PolicySpec(
+        obs_dim=agent.stats.obs_dim,
+        chunk_size=cfg.chunk_size,
+        action_dim=cfg.action_dim,
+        use_rgb=cfg.use_rgb,
+        image_size=cfg.image_size,
+        denoise_steps=agent.policy.denoise_steps,
+    )
+
+
+class PolicyEngine:
+    def __init__(self, agent: Agent, *, version: int, device: str = "cpu", seed: int = 0, keep_versions: int = 1000):
+        self.device = torch.device(device)
+        self._active = agent.to(self.device).eval()
+        self._spare: Agent | None = None
+        self._config = agent.config_dict()
+        self.version = version
+        self.spec = policy_spec(agent)
+        self._lock = threading.Lock()
+        self._seeds = np.random.default_rng(seed)
+        self.model_calls = 0
+        # Versions this server produced chunks with (newest last): transitions may cite them.
+        self._served: OrderedDict[int, None] = OrderedDict({version: None})
+        self._keep = keep_versions
+
+    # -- metadata ---------------------------------------------------------------------------
+    def describe(self) -> dict:
+        agent = self._active
+        return {
+            "version": self.version,
+            "task": agent.policy.task,
+            "control_mode": agent.policy.control_mode,
+            "obs_mode": agent.policy.obs_mode,
+            "obs_dim": self.spec.obs_dim,
+            "chunk_size": self.spec.chunk_size,
+            "action_dim": self.spec.action_dim,
+            "denoise_steps": self.spec.denoise_steps,
+            "use_rgb": self.spec.use_rgb,
+            "image_size": self.spec.image_size,
+            "groups": agent.model.action_groups.to_dict(),
+            "exploration": agent.exploration.to_dict(),
+            "scheme": agent.scheme.name,
+            # the policy's action space: policy = (env - mean) / std; latents live there
+            "action_mean": agent.stats.act_mean.tolist(),
+            "action_std": agent.stats.act_std.tolist(),
+            "device": str(self.device),
+        }
+
+    def served(self, version: int) -> bool:
+        return version in self._served
+
+    # -- weights ----------------------------------------------------------------------------
+    def install(self, version: int, tensors: dict[str, torch.Tensor], config: dict) -> bool:
+        """Serve `version` from the next batch on; False (nothing changes) if it is not newer."""
+        if version <= self.version:
+            return False
+        if config.get("model") != self._config["model"] or config.get("policy") != self._config["policy"]:
+            raise WeightMismatchError(
+                f"version {version} has another architecture or policy config than the served one "
+                f"(model {config.get('model')} vs {self._config['model']})"
+            )
+        spare = self._spare
+        if spare is None or config.get("exploration") != spare.exploration.to_dict():
+            spare = Agent.from_config(config).to(self.device).eval()
+        spare.load_tensors(tensors)  # the active agent keeps serving meanwhile
+        with self._lock:
+            self._spare, self._active = self._active, spare
+            self._config = config
+            self.version = version
+            self._served[version] = None
+            while len(self._served) > self._keep:
+                self._served.popitem(last=False)
+        return True
+
+    # -- acting -----------------------------------------------------------------------------
+    def _generator(self, seed: int | None) -> torch.Generator:
+        g = torch.Generator(device="cpu")
+        return g.manual_seed(int(self._seeds.integers(2**62)) if seed is None else seed)
+
+    @torch.no_grad()
+    def act(self, requests: list[ActRequest]) -> list[ActResult]:
+        """Results in request order. Runs one forward per explore flag (plus one per seeded
+        request when the scheme's draws are not per row)."""
+        results: list[ActResult | None] = [None] * len(requests)
+        with self._lock:
+            agent, version = self._active, self.version
+            for explore in (True, False):
+                idx = [i for i, r in enumerate(requests) if r.explore == explore]
+                if not idx:
+                    continue
+                if agent.scheme.row_separable(explore=explore):
+                    groups = [idx]
+                else:  # unseeded requests share one generator; each seeded one runs alone
+                    groups = [[i for i in idx if requests[i].seed is None]]
+                    groups += [[i] for i in idx if requests[i].seed is not None]
+                for group in groups:
+                    if group:
+                        self._forward(agent, version, requests, group, explore=explore, results=results)
+        return results  # type: ignore[return-value]
+
+    def _forward(self, agent: Agent, version: int, requests, group: list[int], *, explore: bool, results) -> None:
+        t0 = time.perf_counter()
+        reqs = [requests[i] for i in group]
+        rows = [r.rows for r in reqs]
+        state = np.concatenate([r.state for r in reqs])
+        rgb = np.concatenate([r.rgb for r in reqs]) if reqs[0].rgb is not None else None
+        if agent.scheme.row_separable(explore=explore):
+            generator = RowGenerators([self._generator(r.seed) for r in reqs], rows)
+        else:
+            generator = self._generator(reqs[0].seed if len(reqs) == 1 else None)
+        obs = Observation(
+            state=torch.from_numpy(agent.stats.normalize_obs(state)).to(self.device),
+            rgb=None if rgb is None else torch.from_numpy(rgb).to(self.device),
+        )
+        ctx = agent.model.encode(obs)
+        sampled = agent.scheme.sample(agent.model, ctx, generator, explore=explore)
+        arrays = {k: v.cpu().numpy() for k, v in sampled.tensors().items()}
+        action = agent.stats.unnormalize_action(arrays["action"])
+        clean = agent.stats.unnormalize_action(arrays["clean"])
+        self.model_calls += 1
+        dt = time.perf_counter() - t0
+        start = 0
+        for i, r in zip(group, reqs, strict=True):
+            sl = slice(start, start + r.rows)
+            results[i] = ActResult(
+                action=action[sl], clean_action=clean[sl], policy_arrays={k: v[sl] for k, v in arrays.items()},
+                version=version, batch_rows=len(state), model_s=dt,
+            )  # fmt: skip
+            start += r.rows

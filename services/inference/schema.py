@@ -1,0 +1,286 @@
+"""The HTTP API's request bodies: decoding (JSON or msgpack), validation against the served policy,
+and their OpenAPI description.
+
+Every check raises `RequestError` with the dotted path of the offending field, so a client sees
+e.g. `observation.state: expected 25 values per row, got 24`. Validation is complete before any
+side effect: a request that fails here writes nothing.
+
+Arrays arrive as nested JSON lists, or in msgpack as {"dtype", "shape", "data"} maps (raw
+little-endian buffers, see `structrl.wire`). Float fields accept float16/32/64 buffers (JSON
+also accepts integers); integer fields accept integer buffers; booleans accept bool buffers or
+JSON true/false. Floats must be finite.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from structrl.wire import WireError, unpackb
+
+JSON = "application/json"
+MSGPACK = "application/msgpack"
+MSGPACK_TYPES = (MSGPACK, "application/x-msgpack")
+
+
+class RequestError(Exception):
+    """A client mistake: HTTP `status` with a message naming `field`."""
+
+    def __init__(self, status: int, field: str, message: str) -> None:
+        super().__init__(f"{field}: {message}" if field else message)
+        self.status = status
+        self.field = field
+        self.message = message
+
+    def body(self) -> dict:
+        return {"detail": str(self), "field": self.field}
+
+
+def invalid(field: str, message: str) -> RequestError:
+    return RequestError(422, field, message)
+
+
+# ---------------------------------------------------------------------------- bodies
+def media_type(content_type: str | None) -> str:
+    """JSON or MSGPACK for a Content-Type header (parameters ignored); 415 for anything else."""
+    base = (content_type or JSON).split(";")[0].strip().lower()
+    if base in ("", JSON):
+        return JSON
+    if base in MSGPACK_TYPES:
+        return MSGPACK
+    raise RequestError(415, "Content-Type", f"unsupported media type {base!r}; send {JSON} or {MSGPACK}")
+
+
+def decode_body(raw: bytes, kind: str) -> dict:
+    """The request's top-level map; 400 for bytes that are not one JSON / msgpack object."""
+    try:
+        obj = json.loads(raw) if kind == JSON else unpackb(raw)
+    except (ValueError, UnicodeDecodeError) as e:  # json.JSONDecodeError and WireError are ValueErrors
+        what = "JSON" if kind == JSON else "msgpack"
+        field = getattr(e, "args", [""])[0].split(":")[0] if isinstance(e, WireError) else ""
+        raise RequestError(400, field if field.startswith("field") else "body", f"malformed {what}: {e}") from None
+    if not isinstance(obj, dict):
+        raise RequestError(400, "body", f"expected an object at the top level, got {type(obj).__name__}")
+    return obj
+
+
+def check_fields(obj: dict, path: str, *, required: tuple[str, ...], optional: tuple[str, ...]) -> None:
+    """Missing and unknown keys of a map, named with their full path."""
+    prefix = f"{path}." if path else ""
+    for name in required:
+        if name not in obj or obj[name] is None:
+            raise invalid(prefix + name, "field required")
+    known = set(required) | set(optional)
+    unknown = sorted(str(k) for k in obj if k not in known)
+    if unknown:
+        raise invalid(prefix + unknown[0], f"unknown field (allowed: {', '.join(sorted(known))})")
+
+
+def as_map(value: object, field: str) -> dict:
+    if not isinstance(value, dict):
+        raise invalid(field, f"expected an object, got {type(value).__name__}")
+    return value
+
+
+_KINDS = {"float": "fc", "int": "iu", "bool": "b", "uint8": "u"}
+
+
+def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """`value` as an array of `kind` ("float" -> float32, "int" -> int64, "bool", "uint8") whose
+    shape matches `shape` (None: any size); floats must be finite."""
+    if isinstance(value, np.ndarray):
+        arr = value
+        ok = arr.dtype.kind in ("f" if kind == "float" else _KINDS[kind])
+        if kind == "uint8":
+            ok = arr.dtype == np.uint8
+        if not ok:
+            raise invalid(field, f"dtype {arr.dtype} is not allowed here (expected {kind})")
+    else:
+        if isinstance(value, str | bytes | dict) or value is None:
+            raise invalid(field, f"expected an array of {kind}, got {type(value).__name__}")
+        try:
+            arr = np.array(value)
+        except ValueError:
+            raise invalid(field, "ragged or malformed nested list") from None
+        allowed = {"float": "fiu", "int": "iu", "bool": "b", "uint8": "iu"}[kind]
+        if arr.dtype.kind not in allowed or (arr.size == 0 and arr.ndim != len(shape)):
+            got = {"b": "booleans", "U": "strings", "O": "mixed or ragged values"}.get(arr.dtype.kind, str(arr.dtype))
+            raise invalid(field, f"expected {kind} values, got {got}")
+        if kind == "uint8" and arr.size and (arr.min() < 0 or arr.max() > 255):
+            raise invalid(field, "uint8 values must lie in [0, 255]")
+    fits = arr.ndim == len(shape) and all(w is None or g == w for g, w in zip(arr.shape, shape, strict=True))
+    if not fits:
+        want = "[" + ", ".join("N" if d is None else str(d) for d in shape) + "]"
+        raise invalid(field, f"expected shape {want}, got {list(arr.shape)}")
+    if kind == "float":
+        arr = arr.astype(np.float32, copy=False)
+        if not np.isfinite(arr).all():
+            bad = np.argwhere(~np.isfinite(arr))[0].tolist()
+            raise invalid(field, f"values must be finite (NaN or Inf at index {bad})")
+        return arr
+    dtype = {"int": np.int64, "bool": np.bool_, "uint8": np.uint8}[kind]
+    return arr.astype(dtype, copy=False)
+
+
+def scalar_bool(value: object, field: str) -> bool:
+    if not isinstance(value, bool | np.bool_):
+        raise invalid(field, f"expected true or false, got {type(value).__name__}")
+    return bool(value)
+
+
+def scalar_int(value: object, field: str, *, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise invalid(field, f"expected an integer, got {type(value).__name__}")
+    if not lo <= int(value) <= hi:
+        raise invalid(field, f"must lie in [{lo}, {hi}], got {value}")
+    return int(value)
+
+
+# ---------------------------------------------------------------------------- the policy's shapes
+@dataclass(frozen=True)
+class PolicySpec:
+    """What a request must match: the served policy's observation and action shapes."""
+
+    obs_dim: int
+    chunk_size: int
+    action_dim: int
+    use_rgb: bool
+    image_size: int
+    denoise_steps: int
+
+    @property
+    def rgb_shape(self) -> tuple[int, int, int]:
+        return (self.image_size, self.image_size, 3)
+
+
+MAX_SEED = 2**63 - 1
+
+
+@dataclass
+class ActRequest:
+    state: np.ndarray  # [B, S] float32
+    rgb: np.ndarray | None  # [B, H, W, 3] uint8
+    explore: bool
+    seed: int | None
+    batched: bool  # whether the client sent a leading batch axis (the response mirrors it)
+
+    @property
+    def rows(self) -> int:
+        return self.state.shape[0]
+
+
+def _ndim(value: object) -> int:
+    """Nesting depth of an array or nested list (following first elements)."""
+    if isinstance(value, np.ndarray):
+        return value.ndim
+    depth = 0
+    while isinstance(value, list):
+        depth += 1
+        value = value[0] if value else None
+    return depth
+
+
+def parse_observation(
+    obj: object, field: str, spec: PolicySpec, *, rows: int | None = None, batched: bool | None = None
+) -> tuple[dict[str, np.ndarray], bool]:
+    """{"state": [B, S] or [S], "rgb": ...} -> (arrays with a leading batch axis, whether the
+    client sent one). `rows` / `batched` pin the batch size and form where the caller knows them."""
+    obs = as_map(obj, field)
+    check_fields(obs, field, required=("state",), optional=("rgb", "instruction"))
+    if "instruction" in obs and obs["instruction"] is not None and not isinstance(obs["instruction"], str):
+        raise invalid(f"{field}.instruction", "expected a string")
+    is_batched = _ndim(obs["state"]) >= 2
+    if batched is not None and is_batched != batched:
+        want = f"[N, {spec.obs_dim}] (one row per transition)" if batched else f"[{spec.obs_dim}]"
+        raise invalid(f"{field}.state", f"expected shape {want}")
+    lead = (rows,) if is_batched else ()
+    out = {"state": array(obs["state"], f"{field}.state", "float", (*lead, spec.obs_dim))}
+    if spec.use_rgb:
+        if obs.get("rgb") is None:
+            raise invalid(f"{field}.rgb", "field required (the policy reads images)")
+        lead = (out["state"].shape[0],) if is_batched else ()
+        out["rgb"] = array(obs["rgb"], f"{field}.rgb", "uint8", (*lead, *spec.rgb_shape))
+    elif obs.get("rgb") is not None:
+        raise invalid(f"{field}.rgb", "this policy reads no images")
+    if not is_batched:
+        out = {k: v[None] for k, v in out.items()}
+    return out, is_batched
+
+
+def parse_act(body: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
+    check_fields(body, "", required=("observation",), optional=("explore", "seed", "request_id"))
+    obs, batched = parse_observation(body["observation"], "observation", spec)
+    rows = obs["state"].shape[0]
+    if not 1 <= rows <= max_rows:
+        raise invalid("observation.state", f"{rows} rows; a request may carry 1 to {max_rows}")
+    explore = scalar_bool(body["explore"], "explore") if body.get("explore") is not None else True
+    seed = scalar_int(body["seed"], "seed", lo=0, hi=MAX_SEED) if body.get("seed") is not None else None
+    return ActRequest(state=obs["state"], rgb=obs.get("rgb"), explore=explore, seed=seed, batched=batched)
+
+
+# ---------------------------------------------------------------------------- transitions
+TRANSITION_REQUIRED = ("observation", "next_observation", "action", "rewards", "done")
+TRANSITION_OPTIONAL = (
+    "steps", "truncated", "latent", "latent_index", "intervention", "policy_version", "transition_id",
+)  # fmt: skip
+MAX_ID_LEN = 200
+
+
+def parse_transitions(body: dict, spec: PolicySpec, *, max_rows: int) -> tuple[dict[str, np.ndarray], list[str] | None]:
+    """Columnar chunk transitions (leading axis N) -> replay fields and the client's ids (or None).
+
+    Stored fields: obs_state, next_obs_state [S]; obs_rgb, next_obs_rgb when the policy reads
+    images; action [C, D] (env units, as executed); rewards [C]; steps (executed steps, 1..C);
+    done, truncated, intervention, has_latent (bool); latent [C, D] and latent_index (the replay
+    state, zeros when absent); policy_version (-1 when none, e.g. a human's chunk).
+    """
+    check_fields(body, "", required=TRANSITION_REQUIRED, optional=TRANSITION_OPTIONAL)
+    obs, _ = parse_observation(body["observation"], "observation", spec, batched=True)
+    n = obs["state"].shape[0]
+    if not 1 <= n <= max_rows:
+        raise invalid("observation.state", f"{n} transitions; a request may carry 1 to {max_rows}")
+    nxt, _ = parse_observation(body["next_observation"], "next_observation", spec, rows=n, batched=True)
+    c, d = spec.chunk_size, spec.action_dim
+    out: dict[str, np.ndarray] = {"obs_state": obs["state"], "next_obs_state": nxt["state"]}
+    if spec.use_rgb:
+        out["obs_rgb"], out["next_obs_rgb"] = obs["rgb"], nxt["rgb"]
+    out["action"] = array(body["action"], "action", "float", (n, c, d))
+    out["rewards"] = array(body["rewards"], "rewards", "float", (n, c))
+    out["done"] = array(body["done"], "done", "bool", (n,))
+
+    def optional(name: str, kind: str, shape: tuple, *, default) -> np.ndarray:
+        if body.get(name) is None:
+            return np.full(shape, default, dtype={"int": np.int64, "bool": np.bool_, "float": np.float32}[kind])
+        return array(body[name], name, kind, shape)
+
+    steps = optional("steps", "int", (n,), default=c)
+    if ((steps < 1) | (steps > c)).any():
+        raise invalid("steps", f"executed steps per chunk must lie in [1, {c}], got {steps.tolist()}")
+    out["steps"] = steps.astype(np.int32)
+    out["truncated"] = optional("truncated", "bool", (n,), default=False)
+    out["intervention"] = optional("intervention", "bool", (n,), default=False)
+    has_latent = body.get("latent") is not None
+    if has_latent != (body.get("latent_index") is not None):
+        field = "latent_index" if has_latent else "latent"
+        raise invalid(field, "latent and latent_index go together")
+    out["latent"] = optional("latent", "float", (n, c, d), default=0.0)
+    index = optional("latent_index", "int", (n,), default=0)
+    if ((index < 0) | (index >= spec.denoise_steps)).any():
+        raise invalid("latent_index", f"must lie in [0, {spec.denoise_steps - 1}], got {index.tolist()}")
+    out["latent_index"] = index
+    out["has_latent"] = np.full((n,), has_latent, dtype=np.bool_)
+    version = optional("policy_version", "int", (n,), default=-1)
+    if (version < -1).any():
+        raise invalid("policy_version", f"must be -1 (none) or a served version, got {version.tolist()}")
+    out["policy_version"] = version
+    ids = None
+    if body.get("transition_id") is not None:
+        ids = body["transition_id"]
+        if not isinstance(ids, list) or len(ids) != n:
+            raise invalid("transition_id", f"expected a list of {n} strings")
+        for i, tid in enumerate(ids):
+            if not isinstance(tid, str) or not 0 < len(tid) <= MAX_ID_LEN:
+                raise invalid(f"transition_id[{i}]", f"expected a non-empty string of at most {MAX_ID_LEN} characters")
+    return out, ids

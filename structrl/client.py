@@ -1,0 +1,241 @@
+"""A robot-side client for the inference server: numpy, msgpack and httpx only (no torch, Ray or
+ManiSkill), so it installs on a robot's computer next to its drivers.
+
+    client = PolicyClient("http://127.0.0.1:8000", token=os.environ.get("STRUCTRL_API_TOKEN"))
+    out = client.act(obs_state, explore=True)          # out.action: [C, D] chunk to execute
+    client.send_transitions({...})                     # columnar chunk transitions, see the API
+
+`AsyncPolicyClient` has the same methods as coroutines. Requests travel as msgpack with raw
+array buffers (JSON with wire="json"). Connection failures, timeouts and 502/503/504 are retried
+with exponential backoff; other errors raise `PolicyServerError` naming the server's field at
+once. Transitions get a random id each unless the caller supplies `transition_id`, so a retried
+batch is ingested once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import httpx
+import numpy as np
+
+from structrl.wire import packb, unpackb
+
+RETRY_STATUSES = frozenset((502, 503, 504))
+
+
+class PolicyServerError(RuntimeError):
+    """The server refused a request (4xx) or failed (5xx after the retries)."""
+
+    def __init__(self, status: int, detail: str, field: str = "") -> None:
+        super().__init__(f"HTTP {status}: {detail}")
+        self.status = status
+        self.detail = detail
+        self.field = field
+
+
+@dataclass
+class ActResult:
+    """One /act answer. Arrays carry a leading batch axis when the request had one."""
+
+    action: np.ndarray  # [C, D] executed chunk, env units (clip to the robot's limits before use)
+    clean_action: np.ndarray  # [C, D] the noise-free chunk
+    latent: np.ndarray  # [C, D] replay state x_{t_n}, in the policy's action space
+    latent_index: int | np.ndarray
+    log_prob: float | np.ndarray
+    policy_version: int
+    server_timing: dict = field(default_factory=dict)
+    extras: dict = field(default_factory=dict)  # target / chain for in-chain schemes
+
+    @classmethod
+    def from_payload(cls, p: dict) -> ActResult:
+        arr = lambda x: np.asarray(x, dtype=np.float32)  # noqa: E731
+        batched = np.ndim(p["action"]) == 3
+        return cls(
+            action=arr(p["action"]), clean_action=arr(p["clean_action"]), latent=arr(p["latent"]),
+            latent_index=np.asarray(p["latent_index"], np.int64) if batched else int(p["latent_index"]),
+            log_prob=arr(p["log_prob"]) if batched else float(p["log_prob"]),
+            policy_version=int(p["policy_version"]), server_timing=p.get("server_timing", {}),
+            extras={k: arr(p[k]) for k in ("target", "chain") if k in p},
+        )  # fmt: skip
+
+
+class _Codec:
+    """Request building and response parsing shared by the sync and async clients."""
+
+    def __init__(self, url: str, *, token: str | None, wire: str) -> None:
+        if wire not in ("msgpack", "json"):
+            raise ValueError(f"wire must be 'msgpack' or 'json', got {wire!r}")
+        self.base = url.rstrip("/")
+        self.wire = wire
+        self.headers = {"Accept": "application/msgpack" if wire == "msgpack" else "application/json"}
+        if token:
+            self.headers["Authorization"] = f"Bearer {token}"
+
+    def encode(self, body: dict) -> tuple[bytes, dict]:
+        if self.wire == "msgpack":
+            return packb(body), {**self.headers, "Content-Type": "application/msgpack"}
+        return json.dumps(_jsonable(body)).encode(), {**self.headers, "Content-Type": "application/json"}
+
+    @staticmethod
+    def decode(response: httpx.Response) -> dict:
+        kind = response.headers.get("content-type", "")
+        data = unpackb(response.content) if "msgpack" in kind else response.json()
+        if response.status_code >= 400:
+            detail = data.get("detail", response.text) if isinstance(data, dict) else response.text
+            field = data.get("field", "") if isinstance(data, dict) else ""
+            raise PolicyServerError(response.status_code, str(detail), field)
+        return data
+
+    @staticmethod
+    def act_body(state, rgb, *, explore: bool, seed: int | None, instruction: str | None) -> dict:
+        obs: dict = {"state": np.asarray(state, np.float32)}
+        if rgb is not None:
+            obs["rgb"] = np.asarray(rgb, np.uint8)
+        if instruction is not None:
+            obs["instruction"] = instruction
+        body: dict = {"observation": obs, "explore": explore}
+        if seed is not None:
+            body["seed"] = int(seed)
+        return body
+
+    @staticmethod
+    def transitions_body(batch: dict) -> dict:
+        body = dict(batch)
+        n = len(np.asarray(body["action"]))
+        if body.get("transition_id") is None:
+            body["transition_id"] = [uuid.uuid4().hex for _ in range(n)]
+        return body
+
+
+def _jsonable(obj):
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+class PolicyClient:
+    def __init__(
+        self,
+        url: str,
+        *,
+        token: str | None = None,
+        timeout: float = 10.0,
+        retries: int = 3,
+        backoff: float = 0.1,
+        wire: str = "msgpack",
+    ) -> None:
+        self._codec = _Codec(url, token=token, wire=wire)
+        self.retries = retries
+        self.backoff = backoff
+        self._http = httpx.Client(timeout=timeout)
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _request(self, method: str, path: str, body: dict | None = None) -> dict:
+        content, headers = self._codec.encode(body) if body is not None else (None, self._codec.headers)
+        for attempt in range(self.retries + 1):
+            try:
+                response = self._http.request(method, self._codec.base + path, content=content, headers=headers)
+                if response.status_code not in RETRY_STATUSES or attempt == self.retries:
+                    return self._codec.decode(response)
+            except httpx.TransportError:
+                if attempt == self.retries:
+                    raise
+            time.sleep(self.backoff * 2**attempt)
+        raise AssertionError("unreachable")
+
+    def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None) -> ActResult:
+        """A chunk for one observation ([S]) or a batch ([B, S])."""
+        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction)
+        return ActResult.from_payload(self._request("POST", "/act", body))
+
+    def send_transitions(self, batch: dict) -> dict:
+        """Columnar chunk transitions (leading axis N); returns accepted / duplicate counts."""
+        return self._request("POST", "/transitions", self._codec.transitions_body(batch))
+
+    def policy(self) -> dict:
+        return self._request("GET", "/v1/policy")
+
+    def ready(self) -> dict:
+        return self._request("GET", "/readyz")
+
+    def wait_ready(self, timeout: float = 60.0) -> dict:
+        """Poll /readyz until the server answers (ready or degraded)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                return self.ready()
+            except (httpx.TransportError, PolicyServerError):
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+
+
+class AsyncPolicyClient:
+    def __init__(
+        self,
+        url: str,
+        *,
+        token: str | None = None,
+        timeout: float = 10.0,
+        retries: int = 3,
+        backoff: float = 0.1,
+        wire: str = "msgpack",
+        max_connections: int = 100,
+    ) -> None:
+        self._codec = _Codec(url, token=token, wire=wire)
+        self.retries = retries
+        self.backoff = backoff
+        limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
+        self._http = httpx.AsyncClient(timeout=timeout, limits=limits)
+
+    async def __aenter__(self) -> AsyncPolicyClient:
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.aclose()
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def _request(self, method: str, path: str, body: dict | None = None) -> dict:
+        content, headers = self._codec.encode(body) if body is not None else (None, self._codec.headers)
+        for attempt in range(self.retries + 1):
+            try:
+                response = await self._http.request(method, self._codec.base + path, content=content, headers=headers)
+                if response.status_code not in RETRY_STATUSES or attempt == self.retries:
+                    return self._codec.decode(response)
+            except httpx.TransportError:
+                if attempt == self.retries:
+                    raise
+            await asyncio.sleep(self.backoff * 2**attempt)
+        raise AssertionError("unreachable")
+
+    async def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None):
+        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction)
+        return ActResult.from_payload(await self._request("POST", "/act", body))
+
+    async def send_transitions(self, batch: dict) -> dict:
+        return await self._request("POST", "/transitions", self._codec.transitions_body(batch))
+
+    async def policy(self) -> dict:
+        return await self._request("GET", "/v1/policy")
+
+    async def ready(self) -> dict:
+        return await self._request("GET", "/readyz")
