@@ -20,6 +20,7 @@ from structrl.exploration import (
 )
 from structrl.flow import euler_sample, flow_times
 from structrl.models import FlowModelConfig, Observation, TransformerFlow
+from structrl.rng import RowGenerators, randn
 
 
 def tiny_model(seed=0, chunk=5):
@@ -240,3 +241,35 @@ def test_flow_sde_structured_uses_ar1_noise():
 def test_unknown_scheme():
     with pytest.raises(ValueError, match="unknown exploration scheme 'ppo'"):
         make_scheme("ppo", tiny_model(), denoise_steps=4)
+
+
+@pytest.mark.parametrize("name", SCHEMES)
+@pytest.mark.parametrize("explore", [True, False])
+def test_per_row_generators_give_each_block_its_solo_draws(name, explore):
+    """A batch drawn with RowGenerators equals each block sampled alone with its generator."""
+    model = tiny_model()
+    scheme = make_scheme(name, model, denoise_steps=3)
+    ctx = ctx_for(model, b=6)
+    rows, seeds = [1, 3, 2], [11, 12, 13]
+    if not scheme.row_separable(explore=explore):
+        with pytest.raises(ValueError, match="row-separable"):
+            gens = RowGenerators([torch.Generator().manual_seed(s) for s in seeds], rows)
+            scheme.sample(model, ctx, gens, explore=explore)
+        return
+    with torch.no_grad():
+        batched = scheme.sample(model, ctx, RowGenerators([torch.Generator().manual_seed(s) for s in seeds], rows),
+                                explore=explore)  # fmt: skip
+        start = 0
+        for r, seed in zip(rows, seeds, strict=True):
+            solo = scheme.sample(model, ctx[start : start + r], torch.Generator().manual_seed(seed), explore=explore)
+            for field in ("action", "clean", "latent", "log_prob"):
+                torch.testing.assert_close(getattr(batched, field)[start : start + r], getattr(solo, field),
+                                           rtol=1e-5, atol=1e-5)  # fmt: skip
+            start += r
+
+
+def test_row_generators_check_their_rows():
+    with pytest.raises(ValueError, match="row blocks"):
+        RowGenerators([torch.Generator()], [1, 2])
+    with pytest.raises(ValueError, match="draw of 4 rows"):
+        randn((4, 2), RowGenerators([torch.Generator()], [3]))

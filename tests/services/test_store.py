@@ -583,3 +583,24 @@ def test_run_registry_round_trip(redis_client):
             call()
     with pytest.raises(ValueError, match="run_id"):
         registry.create("bad:id", {})
+
+
+def test_a_batch_with_ids_is_written_once_even_across_retries_and_split_calls(redis_client):
+    rng = np.random.default_rng(0)
+    batch = {"x": rng.normal(size=(6, 3)).astype(np.float32), "k": np.arange(6)}
+    # tiny max_call_bytes: every record is its own script call
+    buf = ReplayBuffer(redis_client, "ids", capacity=100, max_call_bytes=1)
+    ids = ["a", "b", "a", "c", "d", "e"]  # "a" repeats inside the batch
+    assert buf.add_many_idempotent(ids, batch) == [True, True, False, True, True, True]
+    assert buf.size() == 5
+    assert buf.add_many_idempotent(ids, batch) == [False] * 6  # a retry writes nothing
+    stored = buf.sample(200, np.random.default_rng(1))
+    assert set(stored["k"].tolist()) == {0, 1, 3, 4, 5}  # the first "a" (k=0) was kept, not the repeat
+    assert buf.add_many_idempotent(["z"], {"x": batch["x"][:1], "k": batch["k"][:1]}) == [True]
+    with pytest.raises(ValueError, match="2 transition ids for 6"):
+        buf.add_many_idempotent(["p", "q"], batch)
+    with pytest.raises(ValueError, match="non-empty"):
+        buf.add_many_idempotent(["p", "", "q", "r", "s", "t"], batch)
+    with pytest.raises(ValueError, match="field 'x'"):
+        buf.add_many_idempotent(list("pqrstu"), {"x": np.zeros((6, 4), np.float32), "k": batch["k"]})
+    assert buf.size() == 6
