@@ -1,7 +1,9 @@
-# The StructRL stack on one host: Redis (persistent), a Ray head and workers, and the trainer
-# that drives a run on that cluster. `docker compose up` starts it; the trainer runs
-# `structrl train` against the Ray head with REDIS_URL pointing at the redis service.
-name: structrl
+# The StructRL stack on one host: Redis (persistent), a Ray head and workers, the trainer that
+# drives a run on that cluster, the inference server following that run's weights, and
+# Prometheus scraping them. `docker compose up` starts it; the trainer runs `structrl train`
+# against the Ray head with REDIS_URL pointing at the redis service. With an NVIDIA GPU, add
+# the GPU reservations: `docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up`.
+# CI validates this file with `docker-compose config` (tests/test_deploy.py).
 
 x-structrl: &structrl
   build:
@@ -58,5 +60,36 @@ services:
       ray-head:
         condition: service_started
 
+  inference:
+    # POST /act and /transitions for robots and external simulators; follows the training run's
+    # weight store (swapping versions between batches) and writes transitions to its replay
+    # buffers. Set STRUCTRL_API_TOKEN in the environment to require a bearer token.
+    <<: *structrl
+    command: ["structrl", "serve", "--run", "structrl-PushCube-v1-s0", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      REDIS_URL: redis://redis:6379/0
+      STRUCTRL_API_TOKEN: ${STRUCTRL_API_TOKEN:-}
+    ports:
+      - "127.0.0.1:8000:8000"
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz')"]
+      interval: 10s
+      retries: 5
+
+  prometheus:
+    image: prom/prometheus:v2.53.0
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus"]
+    volumes:
+      - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./runs:/runs:ro
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:9090:9090"
+    depends_on: [inference]
+
 volumes:
   redis-data:
+  prometheus-data:

@@ -1,5 +1,5 @@
 # StructRL image: the project with its virtual environment, Mesa's Vulkan (lavapipe) for SAPIEN,
-# and Ray. The same image runs the Ray head, Ray workers, the trainer and (later) inference.
+# and Ray. The same image runs the Ray head, Ray workers, the trainer and the inference server.
 FROM python:3.11-slim-bookworm
 
 ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 STRUCTRL_VENV=/opt/venv PATH=/opt/venv/bin:$PATH

@@ -43,14 +43,17 @@ system_packages() {
   major=$(mesa_major || true)
   if [ -z "$major" ] || [ "$major" -lt 23 ]; then need=1; fi
   command -v redis-server >/dev/null || need=1
+  command -v docker-compose >/dev/null || need=1
   [ "$need" = 1 ] || return 0
-  log "installing system packages (Mesa Vulkan from backports, redis-server)"
+  log "installing system packages (Mesa Vulkan from backports, redis-server, docker-compose)"
   local bp=""
   if add_backports; then bp="-t $(. /etc/os-release && echo "$VERSION_CODENAME")-backports"; fi
   as_root apt-get update -qq
   # shellcheck disable=SC2086
   DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq $bp mesa-vulkan-drivers libvulkan1 >/dev/null
   DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq redis-server libegl1 libgl1 >/dev/null
+  # Debian's docker-compose validates docker-compose.yml (`docker-compose config`) with no engine
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq --no-install-recommends docker-compose >/dev/null
 }
 
 # This machine's pip config lists local package folders that pip warns about per package.

@@ -164,7 +164,7 @@ def create_app(
         calls_seen = engine.model_calls
 
     batcher = DynamicBatcher(engine.act, max_rows=config.max_batch_rows, max_wait_s=config.max_wait_ms / 1000,
-                             on_batch=on_batch)  # fmt: skip
+                             on_batch=on_batch, thread_init=engine.init_thread)  # fmt: skip
     metrics.policy_version.set(engine.version)
 
     @asynccontextmanager

@@ -44,6 +44,7 @@ class DynamicBatcher:
         max_rows: int,
         max_wait_s: float = 0.0,
         on_batch: Callable[[int, float], None] | None = None,
+        thread_init: Callable[[], None] | None = None,
     ) -> None:
         if max_rows < 1 or max_wait_s < 0:
             raise ValueError(f"need max_rows >= 1 and max_wait_s >= 0, got {max_rows}, {max_wait_s}")
@@ -56,7 +57,7 @@ class DynamicBatcher:
         self._task: asyncio.Task | None = None
         # One model thread: batches run one at a time, and weight swaps (under the engine's
         # lock) fall between them.
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model")
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="model", initializer=thread_init)
 
     async def start(self) -> None:
         self._queue = asyncio.Queue()

@@ -56,8 +56,12 @@ def policy_spec(agent: Agent) -> PolicySpec:
 
 
 class PolicyEngine:
-    def __init__(self, agent: Agent, *, version: int, device: str = "cpu", seed: int = 0, keep_versions: int = 1000):
+    def __init__(
+        self, agent: Agent, *, version: int, device: str = "cpu", seed: int = 0, threads: int = 1,
+        keep_versions: int = 1000,
+    ) -> None:  # fmt: skip
         self.device = torch.device(device)
+        self.threads = threads
         self._active = agent.to(self.device).eval()
         self._spare: Agent | None = None
         self._config = agent.config_dict()
@@ -69,6 +73,11 @@ class PolicyEngine:
         # Versions this server produced chunks with (newest last): transitions may cite them.
         self._served: OrderedDict[int, None] = OrderedDict({version: None})
         self._keep = keep_versions
+
+    def init_thread(self) -> None:
+        """Run once in the model thread: OpenMP's thread count is a per-thread setting, so one
+        set in the main thread does not reach the thread that runs the model."""
+        torch.set_num_threads(self.threads)
 
     # -- metadata ---------------------------------------------------------------------------
     def describe(self) -> dict:
@@ -124,7 +133,7 @@ class PolicyEngine:
         g = torch.Generator(device="cpu")
         return g.manual_seed(int(self._seeds.integers(2**62)) if seed is None else seed)
 
-    @torch.no_grad()
+    @torch.inference_mode()  # no autograd bookkeeping at all: ~10% faster than no_grad at batch 1
     def act(self, requests: list[ActRequest]) -> list[ActResult]:
         """Results in request order. Runs one forward per explore flag (plus one per seeded
         request when the scheme's draws are not per row)."""

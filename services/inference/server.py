@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -52,6 +53,7 @@ class ServeConfig:
     device: str = "auto"  # auto: cuda when available
     torch_threads: int = 1  # a small policy runs fastest on one thread; raise it for big models
     seed: int = 0  # the server's own noise stream (requests without a seed)
+    gil_switch_ms: float = 0.5  # Python's GIL switch interval for this process (default 5 ms)
     poll_s: float = 1.0  # weight-store polling interval (pub/sub notifies sooner)
     wait_for_weights_s: float = 600.0  # --run without --checkpoint: wait this long for version 1
     out_dir: str = "runs/serve"
@@ -112,10 +114,13 @@ def build_app(cfg: ServeConfig, *, redis_url: str, api_token: str | None = None)
     import torch
 
     torch.set_num_threads(cfg.torch_threads)
+    # The event loop and the model thread share the GIL; with Python's default 5 ms switch
+    # interval a request waiting to be read or answered can sit behind a forward for that long.
+    sys.setswitchinterval(cfg.gil_switch_ms / 1000)
     client = connect(redis_url)
     store = WeightStore(client, cfg.run) if cfg.run is not None else None
     agent, version = _initial_agent(cfg, store)
-    engine = PolicyEngine(agent, version=version, device=_device(cfg.device), seed=cfg.seed)
+    engine = PolicyEngine(agent, version=version, device=_device(cfg.device), seed=cfg.seed, threads=cfg.torch_threads)
     metrics = InferenceMetrics.create()
     health = Health()
     prefix = cfg.replay_prefix

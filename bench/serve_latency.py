@@ -1,0 +1,252 @@
+"""Inference-server latency, batching throughput and transition ingest, over loopback.
+
+Starts `structrl serve` in its own process (and a private redis-server), then measures from a
+client process:
+  model      the engine's batch-1 forward in-process (the same code the server runs), p50
+  batch-1    serial requests from one client, JSON and msgpack: client round trip p50/p99 and
+             the server's own time (server_timing.total_ms) p50
+  32 clients 32 concurrent keep-alive connections, each sending its next msgpack /act when the
+             last returns (a minimal asyncio client, so the load generator stays light), against
+             the same generator with 1 connection: requests/s, p99, server CPU per request
+  ingest     one client posting batches of state transitions (msgpack): transitions/s
+
+Usage: python bench/serve_latency.py [--checkpoint DIR] [--requests 400] [--max-wait-ms 0]
+Without --checkpoint a random policy of the default SFT size (width 128, depth 3) with
+PushCube-v1's shapes is used: latency depends on the architecture, not on the weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _random_checkpoint(out: Path) -> str:
+    import torch
+
+    from structrl.checkpoint import PolicyConfig, save_checkpoint
+    from structrl.data.normalize import NormStats
+    from structrl.envs.groups import CONTROL_MODE_GROUPS
+    from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+
+    torch.manual_seed(0)
+    cfg = FlowModelConfig(state_dim=25, action_dim=7, chunk_size=5,
+                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
+    stats = NormStats(np.zeros(25), np.ones(25), np.zeros(7), np.ones(7))
+    path = save_checkpoint(out / "policy", model=TransformerFlow(cfg), stats=stats, step=0,
+                           policy=PolicyConfig("PushCube-v1", "pd_ee_delta_pose"))  # fmt: skip
+    return str(path)
+
+
+def _pct(xs, q) -> float:
+    return float(np.percentile(np.asarray(xs) * 1e3, q))
+
+
+def model_forward_ms(checkpoint: str, n: int, threads: int) -> float:
+    import torch
+
+    from services.inference.engine import PolicyEngine
+    from services.inference.schema import ActRequest
+    from structrl.agent import Agent
+
+    torch.set_num_threads(threads)
+    engine = PolicyEngine(Agent.from_checkpoint(checkpoint), version=0)
+    req = ActRequest(state=np.zeros((1, engine.spec.obs_dim), np.float32), rgb=None, explore=True, seed=None,
+                     batched=False)  # fmt: skip
+    for _ in range(50):
+        engine.act([req])
+    ts = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        engine.act([req])
+        ts.append(time.perf_counter() - t0)
+    return _pct(ts, 50)
+
+
+def serial(url: str, obs_dim: int, n: int, wire: str) -> dict:
+    from structrl.client import PolicyClient
+
+    c = PolicyClient(url, wire=wire)
+    state = np.zeros(obs_dim, np.float32)
+    for _ in range(30):
+        c.act(state)
+    ts, server = [], []
+    t_all = time.perf_counter()
+    for _ in range(n):
+        t0 = time.perf_counter()
+        r = c.act(state)
+        ts.append(time.perf_counter() - t0)
+        server.append(r.server_timing["total_ms"] / 1e3)
+    wall = time.perf_counter() - t_all
+    c.close()
+    return {"p50_ms": _pct(ts, 50), "p99_ms": _pct(ts, 99), "server_p50_ms": _pct(server, 50),
+            "server_p99_ms": _pct(server, 99), "requests_per_s": n / wall}  # fmt: skip
+
+
+async def _connection(host: str, port: int, request: bytes, n: int, lat: list, rows: list) -> None:
+    """One keep-alive HTTP/1.1 connection sending `request` n times, one after another."""
+    from structrl.wire import unpackb
+
+    reader, writer = await asyncio.open_connection(host, port)
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            length = int(next(h for h in head.split(b"\r\n") if h.lower().startswith(b"content-length")).split(b":")[1])
+            body = await reader.readexactly(length)
+            lat.append(time.perf_counter() - t0)
+            if not head.startswith(b"HTTP/1.1 200"):
+                raise RuntimeError(f"{head.splitlines()[0]!r}: {body[:200]!r}")
+            rows.append(unpackb(body)["server_timing"]["batch_rows"])
+    finally:
+        writer.close()
+
+
+def load(url: str, obs_dim: int, connections: int, per_connection: int) -> dict:
+    """`connections` concurrent clients, each sending the next /act as soon as its last one returns.
+
+    A minimal asyncio HTTP client (prebuilt msgpack request, raw sockets) so that on a machine
+    this small the load generator does not take the CPU the server is being measured with.
+    """
+    from urllib.parse import urlparse
+
+    from structrl.wire import packb
+
+    u = urlparse(url)
+    body = packb({"observation": {"state": np.zeros(obs_dim, np.float32)}, "explore": True})
+    request = (f"POST /act HTTP/1.1\r\nHost: {u.hostname}\r\nContent-Type: application/msgpack\r\n"
+               f"Accept: application/msgpack\r\nContent-Length: {len(body)}\r\n\r\n").encode() + body  # fmt: skip
+    lat: list[float] = []
+    rows: list[int] = []
+
+    async def run() -> float:
+        await asyncio.gather(*(_connection(u.hostname, u.port, request, 5, [], []) for _ in range(connections)))
+        t0 = time.perf_counter()
+        await asyncio.gather(*(_connection(u.hostname, u.port, request, per_connection, lat, rows)
+                               for _ in range(connections)))  # fmt: skip
+        return time.perf_counter() - t0
+
+    wall = asyncio.run(run())
+    return {"connections": connections, "requests_per_s": len(lat) / wall, "p50_ms": _pct(lat, 50),
+            "p99_ms": _pct(lat, 99), "mean_batch_rows": float(np.mean(rows))}  # fmt: skip
+
+
+def ingest(url: str, info: dict, batches: int, batch: int) -> dict:
+    from structrl.client import PolicyClient
+
+    c = PolicyClient(url)
+    s, ch, d = info["obs_dim"], info["chunk_size"], info["action_dim"]
+    rng = np.random.default_rng(0)
+
+    def make(k):
+        return {
+            "observation": {"state": rng.normal(size=(batch, s)).astype(np.float32)},
+            "next_observation": {"state": rng.normal(size=(batch, s)).astype(np.float32)},
+            "action": rng.normal(size=(batch, ch, d)).astype(np.float32),
+            "rewards": np.zeros((batch, ch), np.float32), "done": np.zeros(batch, bool),
+            "latent": rng.normal(size=(batch, ch, d)).astype(np.float32), "latent_index": np.full(batch, 3),
+            "policy_version": np.zeros(batch, np.int64),
+            "transition_id": [f"bench/{k}/{i}" for i in range(batch)],
+        }  # fmt: skip
+
+    payloads = [make(k) for k in range(batches)]
+    c.send_transitions(make(-1))  # warm-up
+    t0 = time.perf_counter()
+    accepted = sum(c.send_transitions(p)["accepted"] for p in payloads)
+    wall = time.perf_counter() - t0
+    c.close()
+    return {"transitions_per_s": accepted / wall, "accepted": accepted, "batch": batch}
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint")
+    ap.add_argument("--requests", type=int, default=400)
+    ap.add_argument("--clients", type=int, default=32)
+    ap.add_argument("--max-wait-ms", type=float, default=0.0)
+    ap.add_argument("--threads", type=int, default=1, help="the server's torch threads")
+    ap.add_argument("--gil-switch-ms", type=float, default=0.5, help="the server's GIL switch interval")
+    ap.add_argument("--no-pin", action="store_true", help="let server and clients share every core")
+    ap.add_argument("--out")
+    args = ap.parse_args()
+    # Clients stand in for robots on other machines: by default the server gets core 0 and the
+    # clients (every measurement's) the other cores, so a client never takes the server's CPU.
+    cores = sorted(os.sched_getaffinity(0))
+    pin = not args.no_pin and len(cores) >= 2
+    server_cpus, client_cpus = ({cores[0]}, set(cores[1:])) if pin else (set(cores), set(cores))
+
+    from services.store import local_redis_server
+    from services.store.local_redis import free_port
+    from structrl.client import PolicyClient
+
+    with tempfile.TemporaryDirectory() as tmp, local_redis_server() as redis_url:
+        ckpt = args.checkpoint or _random_checkpoint(Path(tmp))
+        port = free_port()
+        server = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "serve", "--checkpoint", ckpt, "--port", str(port),
+             "--redis-url", redis_url, "--replay", "bench", "--max-wait-ms", str(args.max_wait_ms),
+             "--torch-threads", str(args.threads), "--gil-switch-ms", str(args.gil_switch_ms),
+             "--log-level", "warning"],
+            env={k: v for k, v in os.environ.items() if k != "STRUCTRL_API_TOKEN"},
+            preexec_fn=lambda: os.sched_setaffinity(0, server_cpus),
+        )  # fmt: skip
+        os.sched_setaffinity(0, client_cpus)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            PolicyClient(url).wait_ready(120)
+            info = PolicyClient(url).policy()
+            result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
+                            "gil_switch_ms": args.gil_switch_ms, "server_cpus": sorted(server_cpus),
+                            "client_cpus": sorted(client_cpus)}  # fmt: skip
+            result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads)
+            for wire in ("json", "msgpack"):
+                result[f"batch1_{wire}"] = serial(url, info["obs_dim"], args.requests, wire)
+            per = max(8, 4 * args.requests // args.clients)
+            for name, conns, n in (("serial_load", 1, args.requests), ("concurrent", args.clients, per)):
+                cpu0 = _cpu_s(server.pid)
+                result[name] = load(url, info["obs_dim"], conns, n)
+                result[name]["server_cpu_ms_per_request"] = 1e3 * (_cpu_s(server.pid) - cpu0) / (conns * n)
+            result["ingest"] = ingest(url, info, batches=20, batch=512)
+        finally:
+            server.terminate()
+            server.wait(20)
+    b1, one, cc = result["batch1_msgpack"], result["serial_load"], result["concurrent"]
+    result["concurrency_speedup"] = cc["requests_per_s"] / one["requests_per_s"]
+    result["concurrency_p99_ratio"] = cc["p99_ms"] / one["p99_ms"]
+    print(json.dumps(result, indent=2))
+    print(
+        f"model forward p50 {result['model_forward_p50_ms']:.2f} ms; PolicyClient batch-1 (msgpack): server p50 "
+        f"{b1['server_p50_ms']:.2f} ms, round trip p50 {b1['p50_ms']:.2f} / p99 {b1['p99_ms']:.2f} ms; json round "
+        f"trip p50 {result['batch1_json']['p50_ms']:.2f} / p99 {result['batch1_json']['p99_ms']:.2f} ms"
+    )
+    print(
+        f"load generator: 1 client {one['requests_per_s']:.0f} req/s (p99 {one['p99_ms']:.1f} ms); {args.clients} "
+        f"clients {cc['requests_per_s']:.0f} req/s = {result['concurrency_speedup']:.1f}x, p99 {cc['p99_ms']:.1f} ms "
+        f"= {result['concurrency_p99_ratio']:.1f}x, mean batch {cc['mean_batch_rows']:.1f} rows, server CPU "
+        f"{cc['server_cpu_ms_per_request']:.2f} ms/request (1 client: {one['server_cpu_ms_per_request']:.2f})"
+    )
+    print(
+        f"ingest: {result['ingest']['transitions_per_s']:.0f} transitions/s in batches of {result['ingest']['batch']}"
+    )
+    if args.out:
+        Path(args.out).write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
