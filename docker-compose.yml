@@ -14,8 +14,12 @@ x-structrl: &structrl
   volumes:
     - ./runs:/app/runs
     - ./data:/app/data
-  environment:
+  environment: &ray-env
     REDIS_URL: redis://redis:6379/0
+    # Ray clusters require token authentication (Ray >= 2.61): every node and the driver share
+    # one secret, e.g. `export RAY_AUTH_TOKEN=$(openssl rand -hex 32)` before `docker compose up`
+    RAY_AUTH_MODE: token
+    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN to a random secret (openssl rand -hex 32)}
 
 services:
   redis:
@@ -52,7 +56,7 @@ services:
                structrl sft --demos data/demos/compose --out-dir runs/compose/sft --steps 2000 &&
                structrl train --checkpoint runs/compose/sft/checkpoints/latest --out-dir runs/compose/train"
     environment:
-      REDIS_URL: redis://redis:6379/0
+      <<: *ray-env
       RAY_ADDRESS: ray-head:6379
     depends_on:
       redis:

@@ -14,6 +14,11 @@ GCS=$(free_port); DASH=$(free_port)
 # `ray.init()` of a training run, say) may hold the defaults, and the job agent then never comes up
 AGENT_HTTP=$(free_port); AGENT_GRPC=$(free_port); METRICS=$(free_port); RUNTIME_ENV=$(free_port); CLIENT=$(free_port)
 TMP=$(mktemp -d /tmp/structrl-ray.XXXXXX)
+# Ray >= 2.61 requires token authentication on every cluster: this one gets its own random
+# token, which `ray start`, `ray job submit` and the job inherit through the environment.
+export RAY_AUTH_MODE=token
+RAY_AUTH_TOKEN=$(.venv/bin/python -c 'import secrets; print(secrets.token_hex(32))')
+export RAY_AUTH_TOKEN
 # Stop only this cluster's processes (`ray stop` would stop every Ray on the machine): all of
 # them carry the temporary directory in their command lines.
 cleanup() {

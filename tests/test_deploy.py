@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -11,11 +12,14 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _compose(*files: str) -> subprocess.CompletedProcess:
+def _compose(*files: str, token: str | None = "t0ken") -> subprocess.CompletedProcess:
     binary = shutil.which("docker-compose")
     assert binary, "docker-compose is missing: scripts/setup.sh installs Debian's package"
     args = [binary, *(x for f in files for x in ("-f", str(ROOT / f))), "config"]
-    return subprocess.run(args, capture_output=True, text=True, timeout=120, cwd=ROOT)
+    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"}
+    if token is not None:
+        env["RAY_AUTH_TOKEN"] = token
+    return subprocess.run(args, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
 
 
 def test_docker_compose_files_validate_and_name_the_stack_services():
@@ -24,6 +28,10 @@ def test_docker_compose_files_validate_and_name_the_stack_services():
     services = yaml.safe_load(out.stdout)["services"]
     assert {"redis", "ray-head", "ray-worker", "learner", "inference", "prometheus"} <= set(services)
     assert "serve" in services["inference"]["command"]
+    for name in ("ray-head", "ray-worker", "learner"):  # one Ray token for every node and the driver
+        assert services[name]["environment"]["RAY_AUTH_TOKEN"] == "t0ken", name
+    missing = _compose("docker-compose.yml", token=None)
+    assert missing.returncode != 0 and "RAY_AUTH_TOKEN" in missing.stderr
     gpu = _compose("docker-compose.yml", "deploy/docker-compose.gpu.yml")
     assert gpu.returncode == 0, gpu.stderr
     devices = yaml.safe_load(gpu.stdout)["services"]["inference"]["deploy"]["resources"]["reservations"]["devices"]
