@@ -303,11 +303,27 @@ def run_client_demo_cmd(cmd) -> dict:
     return run_client_demo(cmd)
 
 
+def run_robot_sim_cmd(cmd) -> dict:
+    """A robot stand-in: ManiSkill driven only through the inference server's HTTP API."""
+    from services.robot_sim import run_robot_sim
+
+    return run_robot_sim(cmd)
+
+
+def run_awac_cmd(cmd) -> dict:
+    """Off-policy AWAC on a robot's transitions, publishing weights for `structrl serve --run`."""
+    from services.awac_run import run_awac
+
+    return run_awac(cmd)
+
+
 # Configs whose import pulls in Ray, Redis or FastAPI are named here and imported on demand.
 LAZY_CONFIGS = {
     "train": ("services.train", "TrainConfig"),
     "serve": ("services.inference.server", "ServeConfig"),
     "client-demo": ("services.client_demo", "ClientDemoCmd"),
+    "robot-sim": ("services.robot_sim", "RobotSimCmd"),
+    "awac": ("services.awac_run", "AWACCmd"),
 }
 
 COMMANDS = {
@@ -320,6 +336,8 @@ COMMANDS = {
     "quickstart": (QuickstartCmd, run_quickstart),
     "serve": (None, run_serve),
     "client-demo": (None, run_client_demo_cmd),
+    "robot-sim": (None, run_robot_sim_cmd),
+    "awac": (None, run_awac_cmd),
 }
 
 

@@ -164,3 +164,38 @@ class InferenceMetrics:
                 "structrl_inference_transitions_rejected", "Transitions rejected", ["reason"], registry=r
             ),
         )  # fmt: skip
+
+
+AWAC_GAUGES = ("loss_q", "loss_v", "loss_actor", "q_mean", "v_mean", "target_mean", "weight_mean", "weight_max",
+               "advantage_mean", "log_prob_mean", "sigma_mean")  # fmt: skip
+
+
+@dataclass
+class AWACMetrics:
+    registry: CollectorRegistry
+    critic_updates: Counter
+    actor_updates: Counter
+    policy_version: Gauge
+    replay_size: Gauge  # labels: buffer
+    replay_inserts: Gauge  # labels: buffer
+    update_seconds: Histogram
+    stats: dict[str, Gauge]
+
+    @classmethod
+    def create(cls) -> AWACMetrics:
+        r = CollectorRegistry()
+        return cls(
+            registry=r,
+            critic_updates=Counter("structrl_awac_critic_updates", "Critic updates", registry=r),
+            actor_updates=Counter("structrl_awac_actor_updates", "Actor updates", registry=r),
+            policy_version=Gauge("structrl_awac_policy_version", "Newest published policy version", registry=r),
+            replay_size=Gauge("structrl_replay_size", "Transitions stored in a replay buffer", ["buffer"], registry=r),
+            replay_inserts=Gauge(
+                "structrl_replay_inserts", "Transitions ever added to a replay buffer", ["buffer"], registry=r
+            ),
+            update_seconds=Histogram(
+                "structrl_awac_update_seconds", "Time of one critic (+ actor) update", buckets=LATENCY_BUCKETS,
+                registry=r,
+            ),
+            stats={k: Gauge(f"structrl_awac_{k}", f"AWAC diagnostic {k}", registry=r) for k in AWAC_GAUGES},
+        )  # fmt: skip

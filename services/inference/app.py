@@ -218,10 +218,11 @@ def create_app(
         kind = media_type(request.headers.get("content-type"))
         raw = await read_body(request, config.max_body_bytes)
         body = await run_in_threadpool(decode_body, raw, kind)
-        fields, ids = await run_in_threadpool(parse_transitions, body, engine.spec, max_rows=config.max_transitions)
+        fields, ids, demo = await run_in_threadpool(parse_transitions, body, engine.spec,
+                                                    max_rows=config.max_transitions)  # fmt: skip
         try:
             await run_in_threadpool(_check_versions, fields["policy_version"])
-            result = await run_in_threadpool(sink.write, fields, ids)
+            result = await run_in_threadpool(sink.write, fields, ids, demo)
         except (redis.RedisError, OSError) as e:
             health.redis_failed(e)
             metrics.redis_up.set(0)

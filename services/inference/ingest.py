@@ -1,5 +1,6 @@
 """Validated chunk transitions into the replay buffers: every one into `online`, intervention ones
-also into `demo`, idempotent per client-supplied transition id.
+(and rows the client marks `demo`, e.g. its fastest successful episodes) also into `demo`,
+idempotent per client-supplied transition id.
 
 Each buffer write is one atomic Redis script call (see `services.store.replay`), after every
 check has passed. The demo write goes first: if Redis fails between the two calls the request
@@ -36,8 +37,11 @@ class TransitionSink:
         self.online = online
         self.demo = demo
 
-    def write(self, fields: dict[str, np.ndarray], ids: list[str] | None) -> IngestResult:
-        human = np.flatnonzero(fields["intervention"])
+    def write(
+        self, fields: dict[str, np.ndarray], ids: list[str] | None, demo: np.ndarray | None = None
+    ) -> IngestResult:
+        keep = fields["intervention"] if demo is None else fields["intervention"] | demo
+        human = np.flatnonzero(keep)
         demo_new = 0
         if len(human):
             part = {k: v[human] for k, v in fields.items()}

@@ -66,6 +66,7 @@ def transitions_openapi(spec: PolicySpec) -> dict:
         "latent": _numbers("N", c, d) | {"description": "the replay latent /act returned"},
         "latent_index": {"type": "array", "items": {"type": "integer"}},
         "intervention": {"type": "array", "items": {"type": "boolean"}, "description": "a human's chunk"},
+        "demo": {"type": "array", "items": {"type": "boolean"}, "description": "also keep in the demo buffer"},
         "policy_version": {"type": "array", "items": {"type": "integer"}, "description": "-1: none"},
         "transition_id": {"type": "array", "items": {"type": "string"}, "description": "idempotency keys"},
     }

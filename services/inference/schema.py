@@ -223,13 +223,16 @@ def parse_act(body: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
 # ---------------------------------------------------------------------------- transitions
 TRANSITION_REQUIRED = ("observation", "next_observation", "action", "rewards", "done")
 TRANSITION_OPTIONAL = (
-    "steps", "truncated", "latent", "latent_index", "intervention", "policy_version", "transition_id",
+    "steps", "truncated", "latent", "latent_index", "intervention", "demo", "policy_version", "transition_id",
 )  # fmt: skip
 MAX_ID_LEN = 200
 
 
-def parse_transitions(body: dict, spec: PolicySpec, *, max_rows: int) -> tuple[dict[str, np.ndarray], list[str] | None]:
-    """Columnar chunk transitions (leading axis N) -> replay fields and the client's ids (or None).
+def parse_transitions(
+    body: dict, spec: PolicySpec, *, max_rows: int
+) -> tuple[dict[str, np.ndarray], list[str] | None, np.ndarray]:
+    """Columnar chunk transitions (leading axis N) -> (replay fields, the client's ids or None,
+    which rows also go to the demo buffer besides interventions).
 
     Stored fields: obs_state, next_obs_state [S]; obs_rgb, next_obs_rgb when the policy reads
     images; action [C, D] (env units, as executed); rewards [C]; steps (executed steps, 1..C);
@@ -261,6 +264,8 @@ def parse_transitions(body: dict, spec: PolicySpec, *, max_rows: int) -> tuple[d
     out["steps"] = steps.astype(np.int32)
     out["truncated"] = optional("truncated", "bool", (n,), default=False)
     out["intervention"] = optional("intervention", "bool", (n,), default=False)
+    # not stored: routes rows (e.g. of the fastest successful episodes) to the demo buffer too
+    demo = optional("demo", "bool", (n,), default=False)
     has_latent = body.get("latent") is not None
     if has_latent != (body.get("latent_index") is not None):
         field = "latent_index" if has_latent else "latent"
@@ -283,4 +288,4 @@ def parse_transitions(body: dict, spec: PolicySpec, *, max_rows: int) -> tuple[d
         for i, tid in enumerate(ids):
             if not isinstance(tid, str) or not 0 < len(tid) <= MAX_ID_LEN:
                 raise invalid(f"transition_id[{i}]", f"expected a non-empty string of at most {MAX_ID_LEN} characters")
-    return out, ids
+    return out, ids, demo

@@ -166,6 +166,11 @@ class ChunkedEnv:
         self._obs: dict[str, np.ndarray] | None = None
 
     # -- observations --------------------------------------------------------------------
+    @property
+    def sim(self):
+        """The underlying ManiSkill env, for privileged state (scripted correctors); never a policy's input."""
+        return self._env.unwrapped
+
     def _convert_obs(self, obs) -> dict[str, np.ndarray]:
         n = self.spec.num_envs
         if isinstance(obs, dict):

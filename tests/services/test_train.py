@@ -75,8 +75,12 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         trainer.start()
         import ray
 
-        first = trainer.iterate()
-        scraped = _scrape_all(tmp_path / "faults" / "prometheus_targets.json")
+        # an update may consume only the other worker's segments: iterate until worker-0 has pushed
+        for _ in range(10):
+            first = trainer.iterate()
+            scraped = _scrape_all(tmp_path / "faults" / "prometheus_targets.json")
+            if scraped["worker-0"]["structrl_rollout_env_steps_total"] > 0:
+                break
         assert scraped["learner"]["structrl_learner_policy_version"] == first["version"]
         assert scraped["worker-0"]["structrl_rollout_env_steps_total"] > 0
         trainer.kill_worker(0)

@@ -1,0 +1,142 @@
+"""`structrl awac`: the off-policy AWAC learner process for a robot (or `structrl robot-sim`).
+
+Reads the replay buffers the inference server writes (`<replay>-online`, `<replay>-demo`),
+updates at the configured update-to-data ratio and publishes weights to the run's weight store,
+which `structrl serve --run RUN` follows. It needs the same Redis as the server ($REDIS_URL or
+--redis-url). SIGTERM / Ctrl-C checkpoint and stop; a learner killed outright resumes from its
+newest checkpoint when started again with the same --run and --out-dir.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from services.metrics import AWAC_GAUGES, AWACMetrics, serve
+from services.store import connect
+from services.store.keys import check_name, run_key
+
+log = logging.getLogger("structrl.awac")
+
+
+@dataclass(frozen=True)
+class AWACCmd:
+    """Off-policy AWAC on a robot's transitions (Redis replay), publishing weights for `structrl serve --run`."""
+
+    checkpoint: str  # SFT checkpoint to adapt (decoded with T = 1)
+    run: str = "awac"
+    method: str = "structrl"  # structrl or gaussian (action-space noise)
+    sigma: float = 0.1
+    replay: str | None = None  # replay buffer prefix; default: the run id (as `structrl serve --run`)
+    replay_capacity: int = 200_000
+    utd: float = 1.0
+    batch_size: int = 256
+    critic_warmup: int = 200
+    publish_every: int = 25
+    checkpoint_every: int = 500
+    actor_lr: float = 3e-5
+    critic_lr: float = 3e-4
+    gamma: float = 0.99
+    max_updates: int | None = None
+    duration_s: float | None = None
+    out_dir: str = "runs/awac"
+    redis_url: str | None = None  # default: $REDIS_URL (the server's Redis)
+    metrics_port: int | None = 0  # 0: a free port; None: no metrics endpoint
+    device: str = "auto"
+    torch_threads: int = 1
+    seed: int = 0
+    log_every: int = 50
+
+    def __post_init__(self) -> None:
+        check_name("--run", self.run)
+        if self.replay is not None:
+            check_name("--replay", self.replay)
+        if self.method not in ("structrl", "gaussian"):
+            raise ValueError(f"--method must be structrl or gaussian (action-space noise), got {self.method!r}")
+        if not (Path(self.checkpoint) / "config.json").is_file():
+            raise ValueError(f"checkpoint not found: {self.checkpoint}")
+
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.out_dir) / self.run
+
+
+def run_awac(cmd: AWACCmd) -> dict:
+    from services.learner.awac import AWACLearnerConfig, AWACService
+    from structrl.agent import ExplorationSpec
+    from structrl.algos.awac import AWACConfig
+
+    logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    url = cmd.redis_url or os.environ.get("REDIS_URL")
+    if not url:
+        raise ValueError("the AWAC learner reads the inference server's Redis: give --redis-url or set REDIS_URL")
+    client = connect(url)
+    cfg = AWACLearnerConfig(
+        checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), exploration=ExplorationSpec(cmd.method, cmd.sigma),
+        awac=AWACConfig(gamma=cmd.gamma), batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup,
+        publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, actor_lr=cmd.actor_lr,
+        critic_lr=cmd.critic_lr, device=cmd.device, torch_threads=cmd.torch_threads, seed=cmd.seed,
+    )  # fmt: skip
+    service = AWACService(
+        cfg, client=client, run_id=cmd.run, replay=cmd.replay or cmd.run, capacity=cmd.replay_capacity
+    )
+    metrics = AWACMetrics.create()
+    port = None
+    if cmd.metrics_port is not None:
+        port = serve(metrics.registry, port=cmd.metrics_port)
+        cmd.run_dir.mkdir(parents=True, exist_ok=True)
+        client.hset(run_key(cmd.run, "metrics_targets"), "awac-learner", f"127.0.0.1:{port}")
+        sd = [{"targets": [f"127.0.0.1:{port}"], "labels": {"job": "structrl-awac", "run": cmd.run}}]
+        (cmd.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
+    stop = {"flag": False}
+
+    def on_signal(signum, _frame) -> None:
+        stop["flag"] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    log.info("AWAC learner for run %s (resumed from %s), version %d, metrics on %s", cmd.run,
+             service.resumed_from, service.version, port)  # fmt: skip
+    t0 = time.monotonic()
+    done = 0
+    while not stop["flag"] and (cmd.max_updates is None or done < cmd.max_updates):
+        if cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s:
+            break
+        if service.due_updates() == 0:
+            _record(metrics, service)
+            time.sleep(0.05)
+            continue
+        u0 = time.perf_counter()
+        stats = service.step()
+        metrics.update_seconds.observe(time.perf_counter() - u0)
+        metrics.critic_updates.inc()
+        if "loss_actor" in stats:
+            metrics.actor_updates.inc()
+        for k in AWAC_GAUGES:
+            if k in stats:
+                metrics.stats[k].set(stats[k])
+        _record(metrics, service)
+        done += 1
+        if done % cmd.log_every == 0:
+            log.info("updates %d (actor %d) | version %d | online %d demo %d | loss_q %.4f loss_v %.4f | w %.2f",
+                     service.learner.critic_updates, service.learner.actor_updates, service.version,
+                     service.online.size(), service.demo.size(), stats["loss_q"], stats["loss_v"],
+                     stats.get("weight_mean", float("nan")))  # fmt: skip
+    path = service.save()
+    summary = {"run": cmd.run, "critic_updates": service.learner.critic_updates,
+               "actor_updates": service.learner.actor_updates, "version": service.version, "checkpoint": path,
+               "online": service.online.size(), "demo": service.demo.size()}  # fmt: skip
+    print(json.dumps(summary))
+    return summary
+
+
+def _record(metrics: AWACMetrics, service) -> None:
+    metrics.policy_version.set(service.version)
+    for name, buf in (("online", service.online), ("demo", service.demo)):
+        metrics.replay_size.labels(name).set(buf.size())
+        metrics.replay_inserts.labels(name).set(buf.inserts())

@@ -1,0 +1,240 @@
+"""`structrl robot-sim`: a robot stand-in that drives a ManiSkill task only through the HTTP API.
+
+It behaves like the robot side of the paper's real-world setup (App. E): at a fixed control
+rate it asks the server for a chunk (POST /act), executes it step by step with actions clipped
+to the controller's bounds and a workspace box, and posts every executed chunk as a transition
+(POST /transitions). A scripted corrector (`structrl.envs.experts`) takes over like a
+SpaceMouse operator: at a chunk boundary, with probability `intervention_rate`, it takes over
+at a random step inside that chunk, discarding the policy's tail, and keeps control for
+`intervention_chunks` chunks. Rewards are sparse (1 on success); a safety stop (the tool
+leaving the workspace by more than a margin) or the time limit ends an episode with zero
+reward, and those transitions are kept as evidence. The ten fastest successful episodes so far
+are also sent to the demo buffer.
+
+Faults: a server that does not answer is retried with backoff while the robot holds still, and
+the next chunk is always requested for the current observation, so a chunk is never executed
+twice. Transitions wait in memory until the server acknowledges them (transition ids make the
+retries idempotent).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from structrl.client import PolicyClient, PolicyServerError
+
+
+@dataclass(frozen=True)
+class RobotSimCmd:
+    """A robot stand-in: ManiSkill driven only through POST /act and /transitions, with a scripted corrector."""
+
+    url: str = "http://127.0.0.1:8000"
+    episodes: int = 10
+    seed: int = 0  # episode seeds are seed, seed+1, ...
+    control_hz: float = 20.0  # env steps per second (0: as fast as possible)
+    intervention_rate: float = 0.1  # chance per chunk that the operator takes over
+    intervention_chunks: int = 3  # chunks the operator keeps control for
+    max_episode_steps: int | None = None
+    workspace_low: tuple[float, float, float] = (-0.35, -0.35, 0.0)  # tool position box (m)
+    workspace_high: tuple[float, float, float] = (0.35, 0.35, 0.45)
+    safety_margin: float = 0.05  # beyond the box by this much: safety stop
+    explore: bool = True
+    send_every: int = 8  # chunks between transition posts (and at every episode end)
+    run_name: str = "robot-sim"  # prefix of transition ids
+    out: str | None = None
+    timeout: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.control_hz < 0 or self.send_every < 1 or self.intervention_chunks < 1:
+            raise ValueError("episodes, send_every, intervention_chunks must be >= 1 and control_hz >= 0")
+        if not 0 <= self.intervention_rate <= 1:
+            raise ValueError(f"intervention_rate must be in [0, 1], got {self.intervention_rate}")
+        if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
+            raise ValueError("workspace_low must be below workspace_high on every axis")
+
+
+@dataclass
+class _Pending:
+    rows: list[dict] = field(default_factory=list)
+
+
+class RobotSim:
+    def __init__(self, cmd: RobotSimCmd, client: PolicyClient, *, sleep=time.sleep) -> None:
+        from structrl.envs.experts import CORRECTORS
+        from structrl.envs.maniskill import ChunkedEnv, EnvSpec
+
+        self.cmd = cmd
+        self.client = client
+        self.sleep = sleep
+        self.info = self._retry(client.policy)
+        spec = EnvSpec(task=self.info["task"], control_mode=self.info["control_mode"],
+                       max_episode_steps=cmd.max_episode_steps, reward_mode="sparse")  # fmt: skip
+        if cmd.intervention_rate > 0 and spec.task not in CORRECTORS:
+            raise ValueError(f"no scripted corrector for {spec.task} ({sorted(CORRECTORS)}); use --intervention-rate 0")
+        self.corrector = CORRECTORS[spec.task]() if spec.task in CORRECTORS else None
+        self.env = ChunkedEnv(spec)
+        self.rng = np.random.default_rng(cmd.seed)
+        self.low, self.high = np.asarray(cmd.workspace_low), np.asarray(cmd.workspace_high)
+        self.pending = _Pending()
+        self.fastest: list[tuple[int, int]] = []  # max-heap of (-steps, seed) of the 10 fastest successes
+        self.stats = {"episodes": 0, "successes": 0, "chunks": 0, "intervened_chunks": 0, "safety_stops": 0,
+                      "acknowledged": 0, "duplicates": 0, "act_retries": 0, "post_retries": 0}  # fmt: skip
+
+    # -- the network ------------------------------------------------------------------------
+    def _retry(self, fn, *args, what: str = "act", **kwargs):
+        """Call until the server answers; client errors (4xx) are not retried."""
+        delay = 0.1
+        while True:
+            try:
+                return fn(*args, **kwargs)
+            except PolicyServerError as e:
+                if e.status < 500:
+                    raise
+            except httpx.TransportError:
+                pass
+            self.stats[f"{what}_retries"] += 1
+            self.sleep(delay)
+            delay = min(2 * delay, 2.0)
+
+    def flush(self) -> None:
+        """Post every unacknowledged transition (retrying until the server takes them)."""
+        if not self.pending.rows:
+            return
+        rows = self.pending.rows
+        col = lambda k: [r[k] for r in rows]  # noqa: E731
+        batch = {
+            "observation": {"state": np.stack(col("obs"))}, "next_observation": {"state": np.stack(col("next"))},
+            "action": np.stack(col("action")), "rewards": np.stack(col("rewards")),
+            "steps": np.asarray(col("steps")), "done": np.asarray(col("done")),
+            "truncated": np.asarray(col("truncated")), "latent": np.stack(col("latent")),
+            "latent_index": np.asarray(col("latent_index")), "intervention": np.asarray(col("intervention")),
+            "demo": np.asarray(col("demo")), "policy_version": np.asarray(col("policy_version")),
+            "transition_id": col("id"),
+        }  # fmt: skip
+        reply = self._retry(self.client.send_transitions, batch, what="post")
+        self.stats["acknowledged"] += reply["accepted"]
+        self.stats["duplicates"] += reply["duplicates"]
+        self.pending.rows = []
+
+    # -- control ----------------------------------------------------------------------------
+    def _safe(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Clip to the controller's bounds; zero position deltas that push the tool out of the box.
+        Returns (action, safety stop)."""
+        action = np.clip(action, -1.0, 1.0)
+        tcp = self.env.sim.agent.tcp.pose.p
+        tcp = (tcp.cpu().numpy() if hasattr(tcp, "cpu") else np.asarray(tcp)).reshape(-1, 3)[0]
+        outward = ((tcp <= self.low) & (action[:3] < 0)) | ((tcp >= self.high) & (action[:3] > 0))
+        action[:3] = np.where(outward, 0.0, action[:3])
+        m = self.cmd.safety_margin
+        return action, bool(((tcp < self.low - m) | (tcp > self.high + m)).any())
+
+    def episode(self, seed: int) -> dict:
+        cmd, env = self.cmd, self.env
+        obs = env.reset(seed)
+        c, d = self.info["chunk_size"], self.info["action_dim"]
+        steps = 0
+        operator_left = 0
+        success = terminated = truncated = stopped = False
+        rows: list[dict] = []
+        tick = time.monotonic()
+        k = 0
+        while not (terminated or truncated or stopped):
+            out = self._retry(self.client.act, obs["state"][0], explore=cmd.explore, seed=int(self.rng.integers(2**62)))
+            chunk = out.action.reshape(c, d)
+            start = None  # the step at which the operator takes over inside this chunk
+            if operator_left > 0:
+                start = 0
+            elif self.corrector is not None and self.rng.random() < cmd.intervention_rate:
+                start = int(self.rng.integers(0, c))
+                operator_left = cmd.intervention_chunks
+            executed = np.zeros((c, d), np.float32)
+            rewards = np.zeros(c, np.float32)
+            before = obs["state"][0].copy()
+            n = 0
+            for j in range(c):
+                # the policy's tail after a takeover is discarded: the operator acts from here on
+                a = self.corrector(env.sim)[:d] if start is not None and j >= start else chunk[j]
+                a, stop = self._safe(np.asarray(a, np.float32))
+                if stop:
+                    stopped = True
+                    break
+                obs, r, term, trunc, succ = env.step(a[None])
+                executed[j], rewards[j] = a, r[0]
+                n += 1
+                success, terminated, truncated = bool(succ[0]), bool(term[0]), bool(trunc[0])
+                if cmd.control_hz > 0:
+                    tick += 1.0 / cmd.control_hz
+                    self.sleep(max(0.0, tick - time.monotonic()))
+                if terminated or truncated:
+                    break
+            if operator_left > 0:
+                operator_left -= 1
+            if n == 0:  # a safety stop before the first step: nothing was executed
+                break
+            steps += n
+            rows.append({
+                "obs": before, "next": obs["state"][0].copy(), "action": executed, "rewards": rewards, "steps": n,
+                "done": terminated, "truncated": truncated or stopped, "latent": out.latent.reshape(c, d),
+                "latent_index": int(out.latent_index), "intervention": start is not None, "demo": False,
+                "policy_version": out.policy_version, "id": f"{cmd.run_name}/seed{seed}/chunk{k}",
+            })  # fmt: skip
+            self.stats["chunks"] += 1
+            self.stats["intervened_chunks"] += start is not None
+            k += 1
+            if len(rows) >= cmd.send_every and not (terminated or truncated or stopped):
+                self.pending.rows.extend(rows)
+                rows = []
+                self.flush()
+        if success and self._is_fastest(seed, steps):
+            for r in rows:  # rows already flushed mid-episode stay online-only
+                r["demo"] = True
+        self.pending.rows.extend(rows)
+        self.flush()
+        self.stats["episodes"] += 1
+        self.stats["successes"] += success
+        self.stats["safety_stops"] += stopped
+        return {"seed": seed, "success": success, "steps": steps, "safety_stop": stopped}
+
+    def _is_fastest(self, seed: int, steps: int) -> bool:
+        if len(self.fastest) < 10:
+            heapq.heappush(self.fastest, (-steps, seed))
+            return True
+        if steps < -self.fastest[0][0]:
+            heapq.heapreplace(self.fastest, (-steps, seed))
+            return True
+        return False
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def run_robot_sim(cmd: RobotSimCmd) -> dict:
+    client = PolicyClient(cmd.url, token=os.environ.get("STRUCTRL_API_TOKEN"), timeout=cmd.timeout, retries=0)
+    sim = RobotSim(cmd, client)
+    episodes = []
+    try:
+        for i in range(cmd.episodes):
+            episodes.append(sim.episode(cmd.seed + i))
+            e = episodes[-1]
+            print(f"episode seed {e['seed']}: success {e['success']}, {e['steps']} steps"
+                  f"{', safety stop' if e['safety_stop'] else ''}", flush=True)  # fmt: skip
+    finally:
+        sim.close()
+        client.close()
+    result = {**sim.stats, "success_rate": sim.stats["successes"] / max(1, sim.stats["episodes"]),
+              "episodes_detail": episodes}  # fmt: skip
+    if cmd.out:
+        Path(cmd.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cmd.out).write_text(json.dumps(result, indent=2))
+    print(f"robot-sim: {sim.stats['successes']}/{sim.stats['episodes']} successes, {sim.stats['chunks']} chunks "
+          f"({sim.stats['intervened_chunks']} with the operator), {sim.stats['acknowledged']} transitions "
+          f"acknowledged")  # fmt: skip
+    return result

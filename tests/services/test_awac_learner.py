@@ -1,0 +1,110 @@
+"""The AWAC learner: updates on real replay data from Redis, exact resume, the T = 1 contract."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.learner.awac import AWACLearner, AWACLearnerConfig, AWACService, t1_agent
+from services.store import ReplayBuffer, WeightStore
+from structrl.agent import Agent, ExplorationSpec
+from structrl.checkpoint import PolicyConfig, save_checkpoint
+from structrl.data.normalize import NormStats
+from structrl.envs.groups import CONTROL_MODE_GROUPS
+from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+
+S, C, D = 10, 5, 7
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> str:
+    torch.manual_seed(0)
+    cfg = FlowModelConfig(state_dim=S, action_dim=D, chunk_size=C, width=32, depth=1, heads=2,
+                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
+    stats = NormStats(np.zeros(S), np.ones(S), np.zeros(D), np.ones(D))
+    return str(save_checkpoint(tmp_path_factory.mktemp("awac") / "sft", model=TransformerFlow(cfg), stats=stats,
+                               policy=PolicyConfig("PickCube-v1", "pd_ee_delta_pose"), step=0))  # fmt: skip
+
+
+def _transitions(rng, n: int) -> dict[str, np.ndarray]:
+    """Replay rows as the inference server stores them; reward 1 where the first action is positive."""
+    action = rng.normal(scale=0.3, size=(n, C, D)).astype(np.float32)
+    rewards = np.zeros((n, C), np.float32)
+    rewards[:, 0] = (action[:, 0, 0] > 0).astype(np.float32)
+    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    return {
+        "obs_state": f32(n, S), "next_obs_state": f32(n, S), "action": action, "rewards": rewards,
+        "steps": np.full(n, C, np.int32), "done": rng.random(n) < 0.1, "truncated": np.zeros(n, bool),
+        "intervention": rng.random(n) < 0.3, "latent": f32(n, C, D), "latent_index": np.zeros(n, np.int64),
+        "has_latent": np.ones(n, bool), "policy_version": np.ones(n, np.int64),
+    }  # fmt: skip
+
+
+def _cfg(tmp_path, checkpoint, **kw) -> AWACLearnerConfig:
+    base = dict(checkpoint=checkpoint, run_dir=str(tmp_path), batch_size=64, critic_warmup=5, publish_every=5,
+                checkpoint_every=10, min_transitions=16, critic_hidden=64)  # fmt: skip
+    return AWACLearnerConfig(**{**base, **kw})
+
+
+def test_awac_needs_t1_decoding(checkpoint, tmp_path):
+    with pytest.raises(ValueError, match="T = 1"):
+        AWACLearner(Agent.from_checkpoint(checkpoint), _cfg(tmp_path, checkpoint))
+    assert t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)).policy.denoise_steps == 1
+
+
+def test_the_critic_fits_and_the_actor_moves_toward_high_advantage_chunks(checkpoint, tmp_path):
+    rng = np.random.default_rng(0)
+    batch = _transitions(rng, 256)
+    learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    before = {k: v.clone() for k, v in learner.agent.model.state_dict().items()}
+    first = learner.update(batch, actor=False)
+    for _ in range(150):
+        last = learner.update(batch, actor=False)
+    assert last["loss_q"] < 0.5 * first["loss_q"]
+    assert all(torch.equal(before[k], v) for k, v in learner.agent.model.state_dict().items())  # critic only
+    out = learner.update(batch, actor=True)
+    assert np.isfinite(out["loss_actor"]) and out["weight_max"] <= np.exp(3.0) + 1e-4
+    assert not all(torch.equal(before[k], v) for k, v in learner.agent.model.state_dict().items())
+
+
+def test_training_state_round_trips_to_bit_identical_updates(checkpoint, tmp_path):
+    rng = np.random.default_rng(1)
+    batches = [_transitions(rng, 64) for _ in range(3)]
+    a = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    for b in batches[:2]:
+        a.update(b, actor=True)
+    tensors, scalars = a.train_state()
+    b_learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    b_learner.agent.load_tensors(a.agent.tensors())
+    b_learner.load_train_state(tensors, scalars)
+    out_a, out_b = a.update(batches[2], actor=True), b_learner.update(batches[2], actor=True)
+    assert out_a == out_b
+    for (k, va), vb in zip(a.agent.state_dict().items(), b_learner.agent.state_dict().values(), strict=True):
+        assert torch.equal(va, vb), k
+
+
+def test_the_service_follows_the_utd_ratio_publishes_and_resumes_after_a_restart(checkpoint, tmp_path, redis_client):
+    rng = np.random.default_rng(2)
+    online = ReplayBuffer(redis_client, "r-online", capacity=1000)
+    demo = ReplayBuffer(redis_client, "r-demo", capacity=1000)
+    cfg = _cfg(tmp_path, checkpoint, utd=0.5)
+    service = AWACService(cfg, client=redis_client, run_id="r", replay="r", capacity=1000)
+    assert service.version == 1 and service.due_updates() == 0  # nothing to learn from yet
+    rows = _transitions(rng, 40)
+    online.add(rows)
+    demo.add({k: v[:8] for k, v in rows.items()})
+    assert service.due_updates() == 20  # utd 0.5 x 40 online transitions
+    assert service.run(max_updates=20) == 20 and service.due_updates() == 0
+    assert service.learner.critic_updates == 20 and service.learner.actor_updates == 15  # warm-up of 5
+    assert service.version == 1 + 3  # publish_every 5 actor updates
+    assert WeightStore(redis_client, "r").latest_version() == 4
+    # a new process: resumes from the checkpoint at update 20, continues the versions
+    again = AWACService(cfg, client=redis_client, run_id="r", replay="r", capacity=1000)
+    assert again.resumed_from is not None and again.learner.critic_updates == 20
+    assert again.version == 5  # it publishes its resumed weights as the next version
+    for (k, va), vb in zip(service.learner.agent.state_dict().items(), again.learner.agent.state_dict().values(),
+                           strict=True):  # fmt: skip
+        assert torch.equal(va, vb), k
+    online.add(_transitions(rng, 10))
+    assert again.due_updates() == 5
