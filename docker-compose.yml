@@ -1,6 +1,6 @@
 # The StructRL stack on one host: Redis (persistent), a Ray head and workers, the trainer that
-# drives a run on that cluster, the inference server following that run's weights, and
-# Prometheus scraping them. `docker compose up` starts it; the trainer runs `structrl train`
+# drives a run on that cluster, the inference server following that run's weights,
+# Prometheus scraping them and Grafana with the dashboards of deploy/grafana. `docker compose up` starts it; the trainer runs `structrl train`
 # against the Ray head with REDIS_URL pointing at the redis service. With an NVIDIA GPU, add
 # the GPU reservations: `docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up`.
 # CI validates this file with `docker-compose config` (tests/test_deploy.py).
@@ -93,6 +93,17 @@ services:
     ports:
       - "127.0.0.1:9090:9090"
     depends_on: [inference]
+
+  grafana:
+    # dashboards for a training run, the inference server and the replay buffers, provisioned
+    # from deploy/grafana (Prometheus datasource included)
+    image: grafana/grafana:11.1.0
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+    ports:
+      - "127.0.0.1:3000:3000"
+    depends_on: [prometheus]
 
 volumes:
   redis-data:

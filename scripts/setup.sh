@@ -44,8 +44,9 @@ system_packages() {
   if [ -z "$major" ] || [ "$major" -lt 23 ]; then need=1; fi
   command -v redis-server >/dev/null || need=1
   command -v docker-compose >/dev/null || need=1
+  command -v prometheus >/dev/null || need=1
   [ "$need" = 1 ] || return 0
-  log "installing system packages (Mesa Vulkan from backports, redis-server, docker-compose)"
+  log "installing system packages (Mesa Vulkan from backports, redis-server, docker-compose, prometheus)"
   local bp=""
   if add_backports; then bp="-t $(. /etc/os-release && echo "$VERSION_CODENAME")-backports"; fi
   as_root apt-get update -qq
@@ -54,6 +55,8 @@ system_packages() {
   DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq redis-server libegl1 libgl1 >/dev/null
   # Debian's docker-compose validates docker-compose.yml (`docker-compose config`) with no engine
   DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq --no-install-recommends docker-compose >/dev/null
+  # Prometheus for `structrl stack up` on machines without Docker (started by the stack, not as a service)
+  DEBIAN_FRONTEND=noninteractive as_root apt-get install -y -qq --no-install-recommends prometheus >/dev/null
 }
 
 # This machine's pip config lists local package folders that pip warns about per package.

@@ -17,6 +17,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import redis
+
 from services.metrics import AWAC_GAUGES, AWACMetrics, serve
 from services.store import connect
 from services.store.keys import check_name, run_key
@@ -104,15 +106,23 @@ def run_awac(cmd: AWACCmd) -> dict:
              service.resumed_from, service.version, port)  # fmt: skip
     t0 = time.monotonic()
     done = 0
+    backoff = 0.1
     while not stop["flag"] and (cmd.max_updates is None or done < cmd.max_updates):
         if cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s:
             break
-        if service.due_updates() == 0:
-            _record(metrics, service)
-            time.sleep(0.05)
+        try:
+            if service.due_updates() == 0:
+                _record(metrics, service)
+                time.sleep(0.05)
+                continue
+            u0 = time.perf_counter()
+            stats = service.step()
+            backoff = 0.1
+        except (redis.RedisError, OSError) as e:  # Redis away: keep the weights, wait, try again
+            log.warning("replay store unreachable (%s); retrying in %.1f s", e, backoff)
+            time.sleep(backoff)
+            backoff = min(2 * backoff, 5.0)
             continue
-        u0 = time.perf_counter()
-        stats = service.step()
         metrics.update_seconds.observe(time.perf_counter() - u0)
         metrics.critic_updates.inc()
         if "loss_actor" in stats:
@@ -127,7 +137,7 @@ def run_awac(cmd: AWACCmd) -> dict:
                      service.learner.critic_updates, service.learner.actor_updates, service.version,
                      service.online.size(), service.demo.size(), stats["loss_q"], stats["loss_v"],
                      stats.get("weight_mean", float("nan")))  # fmt: skip
-    path = service.save()
+    path = service.save()  # the checkpoint is local: it does not need Redis
     summary = {"run": cmd.run, "critic_updates": service.learner.critic_updates,
                "actor_updates": service.learner.actor_updates, "version": service.version, "checkpoint": path,
                "online": service.online.size(), "demo": service.demo.size()}  # fmt: skip

@@ -317,6 +317,13 @@ def run_awac_cmd(cmd) -> dict:
     return run_awac(cmd)
 
 
+def run_stack_cmd(cmd) -> dict:
+    """The stack's services as native processes: `structrl stack up|down|status`."""
+    from services.stack import run_stack
+
+    return run_stack(cmd)
+
+
 # Configs whose import pulls in Ray, Redis or FastAPI are named here and imported on demand.
 LAZY_CONFIGS = {
     "train": ("services.train", "TrainConfig"),
@@ -324,6 +331,7 @@ LAZY_CONFIGS = {
     "client-demo": ("services.client_demo", "ClientDemoCmd"),
     "robot-sim": ("services.robot_sim", "RobotSimCmd"),
     "awac": ("services.awac_run", "AWACCmd"),
+    "stack": ("services.stack", "StackCmd"),
 }
 
 COMMANDS = {
@@ -338,6 +346,7 @@ COMMANDS = {
     "client-demo": (None, run_client_demo_cmd),
     "robot-sim": (None, run_robot_sim_cmd),
     "awac": (None, run_awac_cmd),
+    "stack": (None, run_stack_cmd),
 }
 
 
