@@ -190,6 +190,9 @@ def test_hot_swap_under_load_fails_no_request_and_never_mixes_versions(checkpoin
                 k += 1
 
     def publisher():
+        deadline = time.monotonic() + 30
+        while not all(log) and time.monotonic() < deadline:  # every client served by version 1 first
+            time.sleep(0.05)
         for v in range(2, 7):
             time.sleep(0.3)
             store.publish(published[v], config=config, version=v)
