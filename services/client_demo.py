@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from structrl.client import ActResult, PolicyClient
+from structrl.client import ActResult, ChunkTransition, PolicyClient, transitions_batch
 
 
 @dataclass(frozen=True)
@@ -42,35 +42,24 @@ class ClientDemoCmd:
 
 
 class _Recorder:
-    """Collects one episode's chunk transitions in the columnar form /transitions takes."""
+    """Collects one episode's chunk transitions; ids are given once the episode's seed is known."""
 
     def __init__(self) -> None:
-        self.rows: list[dict] = []
+        self.rows: list[ChunkTransition] = []
         self.last: ActResult | None = None
 
     def add(self, obs: dict, chunk: np.ndarray, res) -> None:
         assert self.last is not None
-        self.rows.append({
-            "obs": obs["state"][0], "next": res.obs["state"][0], "action": chunk[0], "rewards": res.rewards[0],
-            "steps": int(res.steps[0]), "done": bool(res.terminated[0]), "truncated": bool(res.truncated[0]),
-            "latent": self.last.latent, "latent_index": int(self.last.latent_index),
-            "policy_version": self.last.policy_version,
-        })  # fmt: skip
+        self.rows.append(ChunkTransition(
+            obs=obs["state"][0], next_obs=res.obs["state"][0], action=chunk[0], rewards=res.rewards[0],
+            steps=int(res.steps[0]), done=bool(res.terminated[0]), truncated=bool(res.truncated[0]),
+            latent=self.last.latent, latent_index=int(self.last.latent_index),
+            policy_version=self.last.policy_version, transition_id="",
+        ))  # fmt: skip
 
     def batch(self, episode_seed: int) -> dict:
-        col = lambda k: [r[k] for r in self.rows]  # noqa: E731
-        return {
-            "observation": {"state": np.stack(col("obs")).astype(np.float32)},
-            "next_observation": {"state": np.stack(col("next")).astype(np.float32)},
-            "action": np.stack(col("action")).astype(np.float32),
-            "rewards": np.stack(col("rewards")).astype(np.float32),
-            "steps": np.asarray(col("steps"), np.int64),
-            "done": np.asarray(col("done")), "truncated": np.asarray(col("truncated")),
-            "latent": np.stack(col("latent")).astype(np.float32),
-            "latent_index": np.asarray(col("latent_index"), np.int64),
-            "policy_version": np.asarray(col("policy_version"), np.int64),
-            "transition_id": [f"client-demo/seed{episode_seed}/chunk{k}" for k in range(len(self.rows))],
-        }  # fmt: skip
+        ids = [f"client-demo/seed{episode_seed}/chunk{k}" for k in range(len(self.rows))]
+        return transitions_batch([replace(r, transition_id=i) for r, i in zip(self.rows, ids, strict=True)])
 
 
 def run_client_demo(cmd: ClientDemoCmd) -> dict:

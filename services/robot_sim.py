@@ -23,13 +23,13 @@ import heapq
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import httpx
 import numpy as np
 
-from structrl.client import PolicyClient, PolicyServerError
+from structrl.client import ChunkTransition, PolicyClient, PolicyServerError, transitions_batch
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ class RobotSimCmd:
 
 @dataclass
 class _Pending:
-    rows: list[dict] = field(default_factory=list)
+    rows: list[ChunkTransition] = field(default_factory=list)
 
 
 class RobotSim:
@@ -108,17 +108,7 @@ class RobotSim:
         """Post every unacknowledged transition (retrying until the server takes them)."""
         if not self.pending.rows:
             return
-        rows = self.pending.rows
-        col = lambda k: [r[k] for r in rows]  # noqa: E731
-        batch = {
-            "observation": {"state": np.stack(col("obs"))}, "next_observation": {"state": np.stack(col("next"))},
-            "action": np.stack(col("action")), "rewards": np.stack(col("rewards")),
-            "steps": np.asarray(col("steps")), "done": np.asarray(col("done")),
-            "truncated": np.asarray(col("truncated")), "latent": np.stack(col("latent")),
-            "latent_index": np.asarray(col("latent_index")), "intervention": np.asarray(col("intervention")),
-            "demo": np.asarray(col("demo")), "policy_version": np.asarray(col("policy_version")),
-            "transition_id": col("id"),
-        }  # fmt: skip
+        batch = transitions_batch(self.pending.rows)
         reply = self._retry(self.client.send_transitions, batch, what="post")
         self.stats["acknowledged"] += reply["accepted"]
         self.stats["duplicates"] += reply["duplicates"]
@@ -143,7 +133,7 @@ class RobotSim:
         steps = 0
         operator_left = 0
         success = terminated = truncated = stopped = False
-        rows: list[dict] = []
+        rows: list[ChunkTransition] = []
         tick = time.monotonic()
         k = 0
         while not (terminated or truncated or stopped):
@@ -180,12 +170,12 @@ class RobotSim:
             if n == 0:  # a safety stop before the first step: nothing was executed
                 break
             steps += n
-            rows.append({
-                "obs": before, "next": obs["state"][0].copy(), "action": executed, "rewards": rewards, "steps": n,
-                "done": terminated, "truncated": truncated or stopped, "latent": out.latent.reshape(c, d),
-                "latent_index": int(out.latent_index), "intervention": start is not None, "demo": False,
-                "policy_version": out.policy_version, "id": f"{cmd.run_name}/seed{seed}/chunk{k}",
-            })  # fmt: skip
+            rows.append(ChunkTransition(
+                obs=before, next_obs=obs["state"][0].copy(), action=executed, rewards=rewards, steps=n,
+                done=terminated, truncated=truncated or stopped, latent=out.latent.reshape(c, d),
+                latent_index=int(out.latent_index), intervention=start is not None,
+                policy_version=out.policy_version, transition_id=f"{cmd.run_name}/seed{seed}/chunk{k}",
+            ))  # fmt: skip
             self.stats["chunks"] += 1
             self.stats["intervened_chunks"] += start is not None
             k += 1
@@ -193,9 +183,8 @@ class RobotSim:
                 self.pending.rows.extend(rows)
                 rows = []
                 self.flush()
-        if success and self._is_fastest(seed, steps):
-            for r in rows:  # rows already flushed mid-episode stay online-only
-                r["demo"] = True
+        if success and self._is_fastest(seed, steps):  # rows already flushed mid-episode stay online-only
+            rows = [replace(r, demo=True) for r in rows]
         self.pending.rows.extend(rows)
         self.flush()
         self.stats["episodes"] += 1

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
-from structrl.wire import packb, unpackb
+from structrl.wire import jsonable, packb, unpackb
 
 RETRY_STATUSES = frozenset((502, 503, 504))
 
@@ -79,7 +79,7 @@ class _Codec:
     def encode(self, body: dict) -> tuple[bytes, dict]:
         if self.wire == "msgpack":
             return packb(body), {**self.headers, "Content-Type": "application/msgpack"}
-        return json.dumps(_jsonable(body)).encode(), {**self.headers, "Content-Type": "application/json"}
+        return json.dumps(jsonable(body)).encode(), {**self.headers, "Content-Type": "application/json"}
 
     @staticmethod
     def decode(response: httpx.Response) -> dict:
@@ -112,14 +112,41 @@ class _Codec:
         return body
 
 
-def _jsonable(obj):
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    return obj
+@dataclass
+class ChunkTransition:
+    """One executed chunk as a robot records it, for `transitions_batch` / `send_transitions`.
+
+    obs / next_obs are state vectors [S]; action [C, D] is what was executed (env units, a
+    human's steps included); rewards [C] per step (0 after `steps`); latent and latent_index
+    come from the /act answer the chunk started from.
+    """
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    action: np.ndarray
+    rewards: np.ndarray
+    steps: int
+    done: bool  # terminated (success or failure), not a time limit
+    truncated: bool
+    latent: np.ndarray
+    latent_index: int
+    policy_version: int
+    transition_id: str
+    intervention: bool = False
+    demo: bool = False  # also keep in the demo buffer (e.g. one of the fastest successful episodes)
+
+
+def transitions_batch(rows: list[ChunkTransition]) -> dict:
+    """The columnar body POST /transitions takes, from a list of chunk transitions."""
+    col = lambda name, dtype: np.asarray([getattr(r, name) for r in rows], dtype=dtype)  # noqa: E731
+    return {
+        "observation": {"state": col("obs", np.float32)}, "next_observation": {"state": col("next_obs", np.float32)},
+        "action": col("action", np.float32), "rewards": col("rewards", np.float32), "steps": col("steps", np.int64),
+        "done": col("done", bool), "truncated": col("truncated", bool), "latent": col("latent", np.float32),
+        "latent_index": col("latent_index", np.int64), "intervention": col("intervention", bool),
+        "demo": col("demo", bool), "policy_version": col("policy_version", np.int64),
+        "transition_id": [r.transition_id for r in rows],
+    }  # fmt: skip
 
 
 class PolicyClient:

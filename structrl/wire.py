@@ -111,3 +111,14 @@ def unpackb(data: bytes | bytearray | memoryview) -> object:
     except Exception as e:  # msgpack raises several unrelated types (ExtraData, ValueError, StackError, ...)
         raise WireError(f"not a valid msgpack message (truncated or corrupt?): {e}") from None
     return _decode(obj, "", 0)
+
+
+def jsonable(obj):
+    """The same structure with numpy arrays and scalars as JSON-encodable lists and numbers."""
+    if isinstance(obj, np.ndarray | np.generic):
+        return obj.tolist()
+    if isinstance(obj, dict):
+        return {k: jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [jsonable(v) for v in obj]
+    return obj

@@ -30,7 +30,7 @@ from services.inference.openapi import act_openapi, transitions_openapi
 from services.inference.schema import JSON, MSGPACK, RequestError, decode_body, media_type, parse_act, parse_transitions
 from services.metrics import InferenceMetrics
 from services.store import WeightStore
-from structrl.wire import packb
+from structrl.wire import jsonable, packb
 
 log = logging.getLogger("structrl.inference")
 
@@ -112,15 +112,7 @@ def _respond(payload: dict, request: Request, kind: str) -> Response:
     accept = request.headers.get("accept", "")
     if "msgpack" in accept or (kind == MSGPACK and "json" not in accept):
         return Response(packb(payload), media_type=MSGPACK)
-    return Response(json.dumps(_jsonable(payload)), media_type=JSON)
-
-
-def _jsonable(obj):
-    if isinstance(obj, np.ndarray | np.generic):
-        return obj.tolist()
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    return obj
+    return Response(json.dumps(jsonable(payload)), media_type=JSON)
 
 
 def _act_payload(result: ActResult, *, batched: bool, explore: bool, seed: int | None) -> dict:

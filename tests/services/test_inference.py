@@ -32,7 +32,7 @@ from structrl.client import AsyncPolicyClient, PolicyClient, PolicyServerError
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import CONTROL_MODE_GROUPS
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
-from structrl.wire import packb
+from structrl.wire import jsonable, packb
 
 S, C, D = 25, 5, 7
 CAPACITY = 1000
@@ -285,12 +285,6 @@ def _post(url, body, *, kind="json", path="/transitions"):
     )
 
 
-def _jsonable(batch):
-    from structrl.client import _jsonable
-
-    return _jsonable(batch)
-
-
 BAD_TRANSITIONS = [
     ("missing action", lambda b: {k: v for k, v in b.items() if k != "action"}, 422, "action"),
     ("unknown field", lambda b: {**b, "bonus": 1}, 422, "bonus"),
@@ -333,7 +327,7 @@ def test_every_bad_transition_gets_a_4xx_naming_the_field_and_writes_nothing(kin
             if kind == "json" and name == "integer actions":
                 continue  # JSON numbers carry no dtype: 0 is a valid float there
             body = mutate(_transitions(rng))
-            r = _post(url, _jsonable(body) if kind == "json" else packb(body), kind=kind)
+            r = _post(url, jsonable(body) if kind == "json" else packb(body), kind=kind)
             assert r.status_code == status, (name, r.text)
             assert r.json()["field"] == field, (name, r.json())
             assert field in r.json()["detail"]

@@ -114,7 +114,7 @@ def test_the_stack_learns_from_robot_sim_survives_faults_and_stops_clean(pick_ch
 
         # stop Redis for a few seconds while robot-sim runs: both recover, nothing acknowledged is lost
         sim = _robot_sim(url, tmp_path / "sim1.json", episodes=6, seed=10, hz=20)  # ~12 s of control
-        time.sleep(4.0)
+        _wait(lambda: online.inserts() > before, "robot-sim never posted")  # it is mid-run now
         os.kill(status(str(d))["pids"]["redis"], signal.SIGTERM)  # a clean stop flushes the append-only file
         _wait(lambda: httpx.get(f"{url}/readyz").json()["status"] == "degraded", "readyz never said degraded", 30)
         time.sleep(3.0)
