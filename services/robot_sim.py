@@ -7,9 +7,9 @@ to the controller's bounds and a workspace box, and posts every executed chunk a
 SpaceMouse operator: at a chunk boundary, with probability `intervention_rate`, it takes over
 at a random step inside that chunk, discarding the policy's tail, and keeps control for
 `intervention_chunks` chunks. Rewards are sparse (1 on success); a safety stop (the tool
-leaving the workspace by more than a margin) or the time limit ends an episode with zero
-reward, and those transitions are kept as evidence. The ten fastest successful episodes so far
-are also sent to the demo buffer.
+leaving the workspace by more than a margin) ends an episode as a failure (terminal, zero
+reward) and the time limit as a truncation; both transitions are kept as evidence. The ten
+fastest successful episodes so far are also sent to the demo buffer.
 
 Faults: a server that does not answer is retried with backoff while the robot holds still, and
 the next chunk is always requested for the current observation, so a chunk is never executed
@@ -134,11 +134,13 @@ class RobotSim:
         operator_left = 0
         success = terminated = truncated = stopped = False
         rows: list[ChunkTransition] = []
+        episode_rows: list[ChunkTransition] = []
         tick = time.monotonic()
         k = 0
         while not (terminated or truncated or stopped):
             out = self._retry(self.client.act, obs["state"][0], explore=cmd.explore, seed=int(self.rng.integers(2**62)))
             chunk = out.action.reshape(c, d)
+            tick = max(tick, time.monotonic())  # after a stall, do not rush through a backlog of steps
             start = None  # the step at which the operator takes over inside this chunk
             if operator_left > 0:
                 start = 0
@@ -172,10 +174,11 @@ class RobotSim:
             steps += n
             rows.append(ChunkTransition(
                 obs=before, next_obs=obs["state"][0].copy(), action=executed, rewards=rewards, steps=n,
-                done=terminated, truncated=truncated or stopped, latent=out.latent.reshape(c, d),
+                done=terminated or stopped, truncated=truncated, latent=out.latent.reshape(c, d),
                 latent_index=int(out.latent_index), intervention=start is not None,
                 policy_version=out.policy_version, transition_id=f"{cmd.run_name}/seed{seed}/chunk{k}",
             ))  # fmt: skip
+            episode_rows.append(rows[-1])
             self.stats["chunks"] += 1
             self.stats["intervened_chunks"] += start is not None
             k += 1
@@ -183,8 +186,9 @@ class RobotSim:
                 self.pending.rows.extend(rows)
                 rows = []
                 self.flush()
-        if success and self._is_fastest(seed, steps):  # rows already flushed mid-episode stay online-only
-            rows = [replace(r, demo=True) for r in rows]
+        if success and self._is_fastest(seed, steps):
+            # the whole episode again, marked demo: the online buffer skips the ids it has
+            rows = [replace(r, demo=True) for r in episode_rows]
         self.pending.rows.extend(rows)
         self.flush()
         self.stats["episodes"] += 1

@@ -81,13 +81,29 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def _spawn(name: str, args: list[str], root: Path, env: dict | None = None, commands: dict | None = None) -> int:
+def _start_time(pid: int) -> str | None:
+    """The process's start time in clock ticks since boot (/proc), to tell a recorded pid from a reused one."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except (OSError, IndexError):
+        return None
+
+
+def _ours(state: dict, name: str) -> bool:
+    """Whether the recorded pid of `name` is still the process the stack started."""
+    pid = state.get("pids", {}).get(name)
+    return pid is not None and _alive(pid) and _start_time(pid) == state.get("started", {}).get(name)
+
+
+def _spawn(name: str, args: list[str], root: Path, state: dict) -> int:
+    """Start one service in its own session; record its pid, command line and start time in `state`."""
     log = open(root / "logs" / f"{name}.log", "ab")  # noqa: SIM115 - handed to the child
     proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                            start_new_session=True, env={**os.environ, **(env or {})})  # fmt: skip
+                            start_new_session=True, env=os.environ.copy())  # fmt: skip
     log.close()
-    if commands is not None:
-        commands[name] = args
+    state.setdefault("pids", {})[name] = proc.pid
+    state.setdefault("commands", {})[name] = args
+    state.setdefault("started", {})[name] = _start_time(proc.pid)
     return proc.pid
 
 
@@ -135,9 +151,8 @@ def up(cmd: StackCmd) -> dict:
     redis_port, inf_port = free_port(), cmd.inference_port or free_port()
     redis_url = f"redis://127.0.0.1:{redis_port}/0"
     pids: dict[str, int] = {}
-    commands: dict[str, list[str]] = {}
-    state = {"dir": str(root.resolve()), "run": cmd.run, "redis_url": redis_url, "pids": pids,
-             "commands": commands, "inference_url": f"http://127.0.0.1:{inf_port}"}  # fmt: skip
+    state = {"dir": str(root.resolve()), "run": cmd.run, "redis_url": redis_url, "pids": pids, "commands": {},
+             "started": {}, "inference_url": f"http://127.0.0.1:{inf_port}"}  # fmt: skip
 
     def save() -> None:
         _state_path(root).write_text(json.dumps(state, indent=2))
@@ -147,7 +162,7 @@ def up(cmd: StackCmd) -> dict:
         redis_args = ["redis-server", "--bind", "127.0.0.1", "--port", str(redis_port), "--dir",
                       str((root / "redis").resolve()), "--appendonly", "yes", "--appendfsync", "everysec",
                       "--protected-mode", "yes"]  # fmt: skip
-        pids["redis"] = _spawn("redis", redis_args, root, commands=commands)
+        _spawn("redis", redis_args, root, state)
         save()
         client = connect(redis_url)
 
@@ -159,18 +174,17 @@ def up(cmd: StackCmd) -> dict:
 
         _wait(redis_up, "redis-server", cmd.timeout_s, pids)
         learner_dir = root / "awac"
-        pids["learner"] = _spawn("learner", [*exe, "awac", "--checkpoint", cmd.checkpoint, "--run", cmd.run,
-                                             "--out-dir", str(learner_dir), "--redis-url", redis_url,
-                                             "--method", cmd.method, "--sigma", str(cmd.sigma), "--utd", str(cmd.utd),
-                                             "--critic-warmup", str(cmd.critic_warmup),
-                                             "--batch-size", str(cmd.batch_size),
-                                             "--publish-every", str(cmd.publish_every),
-                                             "--checkpoint-every", str(cmd.checkpoint_every)], root,
-                                            commands=commands)  # fmt: skip
+        learner_args = [
+            *exe, "awac", "--checkpoint", cmd.checkpoint, "--run", cmd.run, "--out-dir", str(learner_dir),
+            "--redis-url", redis_url, "--method", cmd.method, "--sigma", str(cmd.sigma), "--utd", str(cmd.utd),
+            "--critic-warmup", str(cmd.critic_warmup), "--batch-size", str(cmd.batch_size),
+            "--publish-every", str(cmd.publish_every), "--checkpoint-every", str(cmd.checkpoint_every),
+        ]  # fmt: skip
+        _spawn("learner", learner_args, root, state)
         save()
-        pids["inference"] = _spawn("inference", [*exe, "serve", "--run", cmd.run, "--port", str(inf_port),
-                                                 "--redis-url", redis_url, "--poll-s", "0.5"], root,
-                                                commands=commands)  # fmt: skip
+        inference_args = [*exe, "serve", "--run", cmd.run, "--port", str(inf_port), "--redis-url", redis_url,
+                          "--poll-s", "0.5"]  # fmt: skip
+        _spawn("inference", inference_args, root, state)
         save()
 
         def inference_up() -> bool:
@@ -188,7 +202,7 @@ def up(cmd: StackCmd) -> dict:
             args = ["prometheus", f"--config.file={cfg.resolve()}",
                     f"--storage.tsdb.path={(root / 'prometheus').resolve()}",
                     f"--web.listen-address=127.0.0.1:{prom_port}"]  # fmt: skip
-            pids["prometheus"] = _spawn("prometheus", args, root, commands=commands)
+            _spawn("prometheus", args, root, state)
             state["prometheus_url"] = f"http://127.0.0.1:{prom_port}"
             save()
 
@@ -211,7 +225,7 @@ def status(directory: str) -> dict:
     if not path.exists():
         return {"running": {}}
     state = json.loads(path.read_text())
-    state["running"] = {n: p for n, p in state.get("pids", {}).items() if _alive(p)}
+    state["running"] = {n: p for n, p in state.get("pids", {}).items() if _ours(state, n)}
     return state
 
 
@@ -221,14 +235,14 @@ def down(directory: str, *, grace_s: float = 15.0) -> dict:
     pids: dict[str, int] = state.get("pids", {})
     for name in reversed(ORDER):
         pid = pids.get(name)
-        if pid is not None and _alive(pid):
+        if pid is not None and _ours(state, name):  # never signal a reused pid
             os.kill(pid, signal.SIGTERM)
             deadline = time.monotonic() + grace_s
             while _alive(pid) and time.monotonic() < deadline:
                 time.sleep(0.1)
             if _alive(pid):
                 os.kill(pid, signal.SIGKILL)
-    left = {n: p for n, p in pids.items() if _alive(p)}
+    left = {n: p for n, p in pids.items() if _ours(state, n)}
     if left:
         raise RuntimeError(f"processes still running after stack down: {left}")
     if _state_path(Path(directory)).exists():
@@ -244,14 +258,14 @@ def restart(directory: str, name: str, *, grace_s: float = 15.0) -> int:
     if name not in state.get("commands", {}):
         raise ValueError(f"no stack service {name!r} recorded in {_state_path(root)}")
     pid = state["pids"].get(name)
-    if pid is not None and _alive(pid):
+    if pid is not None and _ours(state, name):
         os.kill(pid, signal.SIGTERM)
         deadline = time.monotonic() + grace_s
         while _alive(pid) and time.monotonic() < deadline:
             time.sleep(0.1)
         if _alive(pid):
             os.kill(pid, signal.SIGKILL)
-    state["pids"][name] = _spawn(name, state["commands"][name], root)
+    _spawn(name, state["commands"][name], root, state)
     state.pop("running", None)
     _state_path(root).write_text(json.dumps(state, indent=2))
     return state["pids"][name]

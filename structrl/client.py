@@ -84,7 +84,10 @@ class _Codec:
     @staticmethod
     def decode(response: httpx.Response) -> dict:
         kind = response.headers.get("content-type", "")
-        data = unpackb(response.content) if "msgpack" in kind else response.json()
+        try:
+            data = unpackb(response.content) if "msgpack" in kind else response.json()
+        except ValueError:  # a proxy's or a crashed handler's plain-text body
+            data = {"detail": response.text[:500]}
         if response.status_code >= 400:
             detail = data.get("detail", response.text) if isinstance(data, dict) else response.text
             field = data.get("field", "") if isinstance(data, dict) else ""
@@ -193,7 +196,11 @@ class PolicyClient:
         return ActResult.from_payload(self._request("POST", "/act", body))
 
     def send_transitions(self, batch: dict) -> dict:
-        """Columnar chunk transitions (leading axis N); returns accepted / duplicate counts."""
+        """Columnar chunk transitions (leading axis N); returns accepted / duplicate counts.
+
+        Without `transition_id` each row gets a random id, which makes this call's own retries
+        idempotent; a caller that may send the same rows again itself must give stable ids.
+        """
         return self._request("POST", "/transitions", self._codec.transitions_body(batch))
 
     def policy(self) -> dict:

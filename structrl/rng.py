@@ -36,8 +36,10 @@ Generator = torch.Generator | RowGenerators | None
 
 def randn(shape: Sequence[int], generator: Generator, *, dtype=None, device=None) -> torch.Tensor:
     """Standard normal draws of `shape` ([B, ...] when `generator` is a RowGenerators)."""
-    if not isinstance(generator, RowGenerators):
-        return torch.randn(tuple(shape), generator=generator, dtype=dtype, device=device)
+    if generator is None:
+        return torch.randn(tuple(shape), dtype=dtype, device=device)
+    if not isinstance(generator, RowGenerators):  # drawn where the generator lives (a CPU one for a GPU model)
+        return torch.randn(tuple(shape), generator=generator, dtype=dtype, device=generator.device).to(device)
     if shape[0] != generator.batch_size:
         raise ValueError(f"a draw of {shape[0]} rows from generators for {generator.batch_size} rows")
     blocks = [

@@ -116,7 +116,13 @@ class PolicyEngine:
                 f"(model {config.get('model')} vs {self._config['model']})"
             )
         spare = self._spare
-        if spare is None or config.get("exploration") != spare.exploration.to_dict():
+        if (
+            spare is None
+            or config.get("exploration") != spare.exploration.to_dict()
+            or (
+                config.get("stats") != spare.stats.to_dict()  # normalisation is config, not tensors
+            )
+        ):
             spare = Agent.from_config(config).to(self.device).eval()
         spare.load_tensors(tensors)  # the active agent keeps serving meanwhile
         with self._lock:

@@ -32,7 +32,7 @@ class Health:
 
     def redis_failed(self, error: Exception) -> None:
         self.redis_ok = False
-        self.redis_error = f"{type(error).__name__}: {error}"
+        self.redis_error = type(error).__name__  # no addresses on an unauthenticated probe; details go to the log
 
     def redis_succeeded(self) -> None:
         self.redis_ok = True
@@ -74,7 +74,8 @@ class WeightFollower:
 
     def step(self, timeout: float) -> bool:
         """Wait up to `timeout` for a newer version and install it; True if one was swapped in."""
-        current = self.current()
+        # a rejected version stays the newest until another is published: wait past it
+        current = max(self.current(), max(self._rejected, default=-1))
         latest = self.store.wait_for_newer(current, timeout, poll_interval=min(self.poll_s, timeout))
         self.health.redis_succeeded()
         if latest is None or latest in self._rejected:

@@ -57,6 +57,8 @@ def decode_body(raw: bytes, kind: str) -> dict:
     """The request's top-level map; 400 for bytes that are not one JSON / msgpack object."""
     try:
         obj = json.loads(raw) if kind == JSON else unpackb(raw)
+    except RecursionError:
+        raise RequestError(400, "body", "nested too deeply") from None
     except (ValueError, UnicodeDecodeError) as e:  # json.JSONDecodeError and WireError are ValueErrors
         what = "JSON" if kind == JSON else "msgpack"
         field = getattr(e, "args", [""])[0].split(":")[0] if isinstance(e, WireError) else ""
@@ -217,6 +219,9 @@ def parse_act(body: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
         raise invalid("observation.state", f"{rows} rows; a request may carry 1 to {max_rows}")
     explore = scalar_bool(body["explore"], "explore") if body.get("explore") is not None else True
     seed = scalar_int(body["seed"], "seed", lo=0, hi=MAX_SEED) if body.get("seed") is not None else None
+    request_id = body.get("request_id")
+    if request_id is not None and (not isinstance(request_id, str) or len(request_id) > MAX_ID_LEN):
+        raise invalid("request_id", f"expected a string of at most {MAX_ID_LEN} characters")
     return ActRequest(state=obs["state"], rgb=obs.get("rgb"), explore=explore, seed=seed, batched=batched)
 
 

@@ -94,6 +94,8 @@ class AWACLearner:
     """Critic and actor updates on numpy minibatches from the replay (the process-free part)."""
 
     def __init__(self, agent: Agent, cfg: AWACLearnerConfig, *, device: str = "cpu") -> None:
+        if agent.model.config.use_rgb:
+            raise ValueError("the AWAC learner reads state observations; this policy reads images")
         if agent.policy.denoise_steps != 1:
             raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
         self.cfg = cfg

@@ -360,6 +360,7 @@ BAD_ACTS = [
     ("float seed", {"observation": {"state": [0.0] * S}, "seed": 1.5}, 422, "seed"),
     ("images for a state policy", {"observation": {"state": [0.0] * S, "rgb": [[[0, 0, 0]]]}}, 422, "observation.rgb"),
     ("too many rows", {"observation": {"state": [[0.0] * S] * 65}}, 422, "observation.state"),
+    ("request_id not a string", {"observation": {"state": [0.0] * S}, "request_id": 2**70}, 422, "request_id"),
 ]
 
 
@@ -381,6 +382,7 @@ def test_every_bad_act_gets_a_4xx_naming_the_field(checkpoint, redis_url, redis_
         assert (
             httpx.post(url + "/act", content=b"[1, 2]", headers={"Content-Type": "application/json"}).status_code == 400
         )
+        assert _post(url, b"[" * 60_000, kind="raw-json", path="/act").status_code == 400  # nesting
         huge = {"observation": {"state": [0.0] * 50_000}}
         assert httpx.post(url + "/act", json=huge).status_code == 413
         assert httpx.get(url + "/nowhere").status_code == 404
@@ -545,3 +547,22 @@ def test_serve_command_starts_and_refuses_an_unknown_checkpoint(checkpoint, redi
     finally:
         proc.terminate()
         proc.wait(20)
+
+
+def test_a_swap_to_weights_with_other_normalisation_uses_that_normalisation(checkpoint):
+    """Normalisation statistics travel in the config, not the tensors: the engine's reused spare
+    agent must take them from each version."""
+    from services.inference.engine import PolicyEngine
+    from services.inference.schema import ActRequest
+
+    base = Agent.from_checkpoint(checkpoint)
+    engine = PolicyEngine(Agent.from_checkpoint(checkpoint), version=0)
+    state = _obs(np.random.default_rng(9))
+    req = ActRequest(state=state[None], rgb=None, explore=True, seed=4, batched=False)
+    for version, scale in ((1, 2.0), (2, 0.5), (3, 3.0)):  # version 3 reuses the spare of version 1
+        config = base.config_dict()
+        config["stats"] = {**config["stats"], "obs_std": [scale] * S, "act_std": [scale] * D}
+        assert engine.install(version, base.tensors(), config)
+        want = Agent.from_config(config).eval()
+        want.load_tensors(base.tensors())
+        np.testing.assert_allclose(engine.act([req])[0].action[0], reference(want, state, 4)[0], atol=1e-5)
