@@ -104,7 +104,12 @@ class EvalCmd:
     out: str | None = None  # JSON report path; default: <checkpoint>/eval.json
     max_episode_steps: int | None = None
     denoise_steps: int | None = None  # override the checkpoint's T (the ODE is valid at any T)
+    execute_steps: int | None = None  # receding horizon: run only the first k actions of each chunk
     device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.execute_steps is not None and self.execute_steps < 1:
+            raise ValueError(f"--execute-steps must be >= 1, got {self.execute_steps}")
 
 
 def run_eval(cmd: EvalCmd) -> dict:
@@ -134,8 +139,9 @@ def run_eval(cmd: EvalCmd) -> dict:
         bar.set_postfix(success=f"{wins / bar.n:.2f}")
 
     try:
+        k = cmd.execute_steps
         report = evaluate(
-            lambda obs, gen: policy.act(obs, generator=gen),
+            lambda obs, gen: policy.act(obs, generator=gen)[:, :k],
             spec,
             [cmd.seed + i for i in range(cmd.episodes)],
             video_dir=out.parent / "videos",
@@ -146,6 +152,7 @@ def run_eval(cmd: EvalCmd) -> dict:
         bar.close()
     result = report.to_dict()
     result["checkpoint"] = str(ckpt.path)
+    result["execute_steps"] = cmd.execute_steps
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(
