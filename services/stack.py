@@ -118,6 +118,19 @@ def _wait(predicate, what: str, timeout: float, pids: dict[str, int]) -> None:
         time.sleep(0.2)
 
 
+def _answers(url: str):
+    """A predicate: whether `url` answers 200 now."""
+    import httpx
+
+    def check() -> bool:
+        try:
+            return httpx.get(url, timeout=1.0).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    return check
+
+
 def _prometheus_config(root: Path, run: str, inference: str, learner_targets: Path, interval_s: float) -> Path:
     interval = f"{max(1, round(interval_s * 1000))}ms"  # Prometheus durations take integers only
     token = os.environ.get("STRUCTRL_API_TOKEN")
@@ -138,7 +151,6 @@ def _prometheus_config(root: Path, run: str, inference: str, learner_targets: Pa
 
 
 def up(cmd: StackCmd) -> dict:
-    import httpx
 
     from services.store import connect
 
@@ -187,13 +199,7 @@ def up(cmd: StackCmd) -> dict:
         _spawn("inference", inference_args, root, state)
         save()
 
-        def inference_up() -> bool:
-            try:
-                return httpx.get(f"{state['inference_url']}/readyz", timeout=1.0).status_code == 200
-            except httpx.HTTPError:
-                return False
-
-        _wait(inference_up, "the inference server", cmd.timeout_s, pids)
+        _wait(_answers(f"{state['inference_url']}/readyz"), "the inference server", cmd.timeout_s, pids)
         targets = learner_dir / cmd.run / "prometheus_targets.json"
         _wait(targets.exists, "the learner's metrics endpoint", cmd.timeout_s, pids)
         if cmd.prometheus:
@@ -205,14 +211,7 @@ def up(cmd: StackCmd) -> dict:
             _spawn("prometheus", args, root, state)
             state["prometheus_url"] = f"http://127.0.0.1:{prom_port}"
             save()
-
-            def prom_up() -> bool:
-                try:
-                    return httpx.get(f"{state['prometheus_url']}/-/ready", timeout=1.0).status_code == 200
-                except httpx.HTTPError:
-                    return False
-
-            _wait(prom_up, "Prometheus", cmd.timeout_s, pids)
+            _wait(_answers(f"{state['prometheus_url']}/-/ready"), "Prometheus", cmd.timeout_s, pids)
     except BaseException:
         down(cmd.dir)
         raise
