@@ -11,7 +11,7 @@ import torch
 
 from services.rollout.segments import SAMPLED_PREFIX
 from structrl.agent import Agent
-from structrl.algos.ppo import PPOLossConfig, gae, ppo_loss
+from structrl.algos.ppo import PPOLossConfig, RunningMoments, gae, ppo_loss
 from structrl.exploration import Sampled
 from structrl.models.base import Observation
 from structrl.noise import RegularizerWeights, noise_regularizer
@@ -22,7 +22,10 @@ class PPOConfig:
     gamma: float = 0.99
     lam: float = 0.95
     clip: float = 0.2
-    value_clip: float | None = 0.2
+    # None: an unclipped value loss. Clipping V to old +- 0.2 holds a fresh critic near 0 for
+    # many updates when returns are tens of units (measured: advantages became raw returns)
+    value_clip: float | None = None
+    normalize_returns: bool = True  # the critic regresses returns scaled by their running moments
     value_coef: float = 0.5
     epochs: int = 4
     minibatch: int = 64
@@ -32,7 +35,7 @@ class PPOConfig:
     value_lr: float = 3e-4
     noise_lr: float = 1e-4
     max_grad_norm: float = 1.0
-    critic_warmup_updates: int = 3  # the first updates fit only the fresh value head
+    critic_warmup_updates: int = 5  # the first updates fit only the fresh value head
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
     use_regularizer: bool = True
@@ -65,16 +68,33 @@ class PPOLearner:
         )
         self.generator = torch.Generator().manual_seed(seed)
         self.updates = 0
+        self.returns = RunningMoments()
 
     def _sampled(self, segments, idx_shape) -> Sampled:
         fields = {k[len(SAMPLED_PREFIX) :] for k in segments[0] if k.startswith(SAMPLED_PREFIX)}
         flat = {f: _stack(segments, SAMPLED_PREFIX + f).flatten(0, 1).to(self.device) for f in fields}
         return Sampled(**flat)
 
+    def _scale(self) -> tuple[float, float]:
+        """(shift, scale) between the value head's output and returns."""
+        if not self.config.normalize_returns or self.returns.count == 0:
+            return 0.0, 1.0
+        return self.returns.mean, self.returns.std
+
     def _values(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(o) in return units."""
+        shift, scale = self._scale()
         with torch.no_grad():
             ctx = self.agent.model.encode(Observation(state=obs.to(self.device)))
-            return self.agent.value(self.agent.model.pooled(ctx))
+            return self.agent.value(self.agent.model.pooled(ctx)) * scale + shift
+
+    def _clip_gradients(self) -> dict[str, torch.Tensor]:
+        """Clip each parameter group's gradient on its own: one global norm lets the critic's
+        large regression gradients shrink the actor's step to nothing."""
+        norms = {}
+        for group in self.optimizer.param_groups:
+            norms[group["name"]] = torch.nn.utils.clip_grad_norm_(group["params"], self.config.max_grad_norm)
+        return norms
 
     def update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
         """One PPO update on N segments of T chunks each; returns averaged diagnostics."""
@@ -89,10 +109,14 @@ class PPOLearner:
             rewards, values, _stack(segments, "done"), gamma=cfg.gamma, lam=cfg.lam,
             truncated=_stack(segments, "truncated"), bootstrap=final_values,
         )  # fmt: skip
+        if cfg.normalize_returns:
+            self.returns.update(ret)
+        shift, scale = self._scale()  # the critic's targets and old values in its own units
         sampled = self._sampled(segments, (n, t_len))
         flat_obs = obs[:, :-1].flatten(0, 1).to(self.device)
-        flat_adv, flat_ret = adv.flatten().to(self.device), ret.flatten().to(self.device)
-        old_values = values[:, :-1].flatten().to(self.device)
+        flat_adv = adv.flatten().to(self.device)
+        flat_ret = ((ret.flatten() - shift) / scale).to(self.device)
+        old_values = ((values[:, :-1].flatten() - shift) / scale).to(self.device)
         total = n * t_len
         actor_on = self.updates >= cfg.critic_warmup_updates
         sums: dict[str, float] = {}
@@ -115,9 +139,9 @@ class PPOLearner:
                     out = {**out, **{k: v for k, v in reg.items() if k != "loss"}}
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.agent.parameters(), cfg.max_grad_norm)
+                norms = self._clip_gradients()
                 self.optimizer.step()
-                out["grad_norm"] = grad_norm
+                out.update({f"grad_norm_{k}": v for k, v in norms.items()})
                 out["sigma_mean"] = ev.sigma.mean()
                 for k, val in out.items():
                     sums[k] = sums.get(k, 0.0) + float(val.detach())
@@ -132,7 +156,7 @@ class PPOLearner:
         stats.update(
             minibatches=count, transitions=total, actor_updated=float(actor_on), early_stop=float(stop),
             advantage_mean=float(adv.mean()), return_mean=float(ret.mean()), reward_mean=float(rewards.mean()),
-            value_mean=float(values.mean()),
+            value_mean=float(values.mean()), return_scale=scale,
         )  # fmt: skip
         stats.update(self.sigma_by_group(sampled))
         return stats
@@ -154,7 +178,7 @@ class PPOLearner:
         tensors, scalars = optimizer_state_to_files(self.optimizer)
         tensors = {f"opt/{k}": v for k, v in tensors.items()}
         tensors["rng/generator"] = self.generator.get_state()
-        return tensors, {"optimizer": scalars, "updates": self.updates}
+        return tensors, {"optimizer": scalars, "updates": self.updates, "returns": self.returns.state()}
 
     def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
         from structrl.checkpoint import optimizer_state_from_files
@@ -163,3 +187,4 @@ class PPOLearner:
         self.optimizer.load_state_dict(optimizer_state_from_files(opt, scalars["optimizer"]))
         self.generator.set_state(tensors["rng/generator"])
         self.updates = int(scalars.get("updates", 0))
+        self.returns = RunningMoments(**scalars.get("returns", {}))

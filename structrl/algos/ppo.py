@@ -45,6 +45,35 @@ def gae(
     return adv, adv + values[:, :-1]
 
 
+class RunningMoments:
+    """Running mean and variance of a stream of batches (Chan et al.'s pairwise update), used to
+    keep the critic's regression targets near unit scale whatever the reward scale."""
+
+    def __init__(self, mean: float = 0.0, var: float = 1.0, count: float = 0.0) -> None:
+        self.mean, self.var, self.count = float(mean), float(var), float(count)
+
+    def update(self, x: torch.Tensor) -> None:
+        x = x.detach().double().flatten()
+        n = x.numel()
+        if n == 0:
+            return
+        b_mean, b_var = float(x.mean()), float(x.var(unbiased=False))
+        if self.count == 0:
+            self.mean, self.var, self.count = b_mean, b_var, float(n)
+            return
+        total = self.count + n
+        delta = b_mean - self.mean
+        m2 = self.var * self.count + b_var * n + delta * delta * self.count * n / total
+        self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
+
+    @property
+    def std(self) -> float:
+        return max(self.var, 1e-8) ** 0.5
+
+    def state(self) -> dict[str, float]:
+        return {"mean": self.mean, "var": self.var, "count": self.count}
+
+
 @dataclass(frozen=True)
 class PPOLossConfig:
     clip: float = 0.2

@@ -1,0 +1,86 @@
+"""The PPO learner's update on real ManiSkill segments: critic scaling and per-group clipping."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from services.learner.ppo import PPOConfig, PPOLearner
+from services.rollout.segments import SegmentCollector
+from structrl.agent import Agent, ExplorationSpec
+from structrl.algos.ppo import RunningMoments
+from structrl.envs import ChunkedEnv, EnvSpec
+
+
+def test_running_moments_match_numpy_over_the_concatenated_stream():
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(3.0, 7.0, size=n) for n in (1, 5, 64, 3, 200)]
+    m = RunningMoments()
+    for b in batches:
+        m.update(torch.from_numpy(b))
+    flat = np.concatenate(batches)
+    assert m.count == flat.size
+    assert m.mean == pytest.approx(flat.mean(), rel=1e-12)
+    assert m.var == pytest.approx(flat.var(), rel=1e-10)
+    again = RunningMoments(**m.state())
+    assert (again.mean, again.var, again.count) == (m.mean, m.var, m.count)
+
+
+@pytest.fixture(scope="module")
+def segments(sft_checkpoint):
+    agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
+    collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=3)
+    return [collector.collect(8)[0] for _ in range(2)]
+
+
+def _learner(ckpt, **kw) -> PPOLearner:
+    torch.manual_seed(0)
+    return PPOLearner(Agent.from_checkpoint(ckpt, ExplorationSpec()), PPOConfig(epochs=1, minibatch=64, **kw), seed=0)
+
+
+def _scaled(segments, k):
+    return [{**s, "reward": s["reward"] * k} for s in segments]
+
+
+def test_the_actor_step_does_not_depend_on_the_reward_scale(sft_checkpoint, segments):
+    """With V = 0 the advantages scale with the rewards and are normalised per minibatch, so the
+    policy gradient is the same for rewards x1 and x1000; the critic's gradient is not. With one
+    global clip norm the large critic gradient would shrink the actor's step; clipping per
+    parameter group keeps it (plain SGD, so the step is the clipped gradient)."""
+    steps = []
+    for k in (1.0, 1000.0):
+        learner = _learner(sft_checkpoint, critic_warmup_updates=0, normalize_returns=False, max_grad_norm=0.5)
+        torch.nn.init.zeros_(learner.agent.value.net[-1].weight)
+        torch.nn.init.zeros_(learner.agent.value.net[-1].bias)
+        learner.optimizer = torch.optim.SGD(
+            [{k_: v for k_, v in g.items() if k_ in ("params", "lr", "name")} for g in learner.optimizer.param_groups]
+        )
+        before = [p.detach().clone() for p in learner.agent.model.parameters()]
+        stats = learner.update(_scaled(segments, k))
+        steps.append(torch.cat([(p.detach() - b).flatten() for p, b in zip(learner.agent.model.parameters(), before)]))
+        if k > 1:
+            assert stats["grad_norm_value"] > 10 * stats["grad_norm_actor"]
+    assert steps[0].abs().max() > 0
+    torch.testing.assert_close(steps[0], steps[1], rtol=1e-4, atol=1e-9)
+
+
+def test_the_critic_regresses_returns_in_units_of_their_running_moments(sft_checkpoint, segments):
+    """Returns of hundreds of units: the critic's targets are rescaled, so a few critic-only
+    updates bring V near the returns; its output in return units is what GAE uses."""
+    learner = _learner(sft_checkpoint, critic_warmup_updates=100, value_lr=1e-3)
+    big = _scaled(segments, 300.0)
+    first = learner.update(big)
+    assert learner.returns.count == 2 * 8
+    assert first["return_scale"] == pytest.approx(learner.returns.std)
+    before = [p.detach().clone() for p in learner.agent.model.parameters()]
+    for _ in range(30):
+        stats = learner.update(big)
+    assert all(torch.equal(p, b) for p, b in zip(learner.agent.model.parameters(), before))  # critic only
+    obs = torch.from_numpy(np.stack([s["obs"][:-1] for s in big])).flatten(0, 1)
+    values = learner._values(obs)
+    ret_std = learner.returns.std
+    assert stats["loss_value"] < 0.5 * first["loss_value"]
+    assert float(values.std()) > 0.1 * ret_std  # V tracks the returns' spread, not a constant near 0
+    state = learner.train_state()[1]["returns"]
+    assert state["count"] == learner.returns.count
