@@ -22,8 +22,8 @@ class PPOConfig:
     gamma: float = 0.99
     lam: float = 0.95
     clip: float = 0.2
-    # None: an unclipped value loss. Clipping V to old +- 0.2 holds a fresh critic near 0 for
-    # many updates when returns are tens of units (measured: advantages became raw returns)
+    # None: an unclipped value loss. Clipping V to old +- 0.2 lets a fresh critic move 0.2 per
+    # update, so with returns of tens of units its advantages stay close to raw returns
     value_clip: float | None = None
     normalize_returns: bool = True  # the critic regresses returns scaled by their running moments
     value_coef: float = 0.5
