@@ -77,9 +77,17 @@ class RobotSim:
         self.info = self._retry(client.policy)
         spec = EnvSpec(task=self.info["task"], control_mode=self.info["control_mode"],
                        max_episode_steps=cmd.max_episode_steps, reward_mode="sparse")  # fmt: skip
-        if cmd.intervention_rate > 0 and spec.task not in CORRECTORS:
-            raise ValueError(f"no scripted corrector for {spec.task} ({sorted(CORRECTORS)}); use --intervention-rate 0")
-        self.corrector = CORRECTORS[spec.task]() if spec.task in CORRECTORS else None
+        # a corrector acts in one control mode (PlugCharger's assumes the in-hand start of its 6-D mode)
+        corrector_cls = CORRECTORS.get(spec.task)
+        if corrector_cls is not None and corrector_cls.control_mode != spec.control_mode:
+            corrector_cls = None
+        if cmd.intervention_rate > 0 and corrector_cls is None:
+            available = sorted(f"{task} ({cls.control_mode})" for task, cls in CORRECTORS.items())
+            raise ValueError(
+                f"no scripted corrector for {spec.task} in control mode {spec.control_mode!r} "
+                f"(available: {', '.join(available)}); use --intervention-rate 0"
+            )
+        self.corrector = corrector_cls() if corrector_cls is not None else None
         self.env = ChunkedEnv(spec)
         self.rng = np.random.default_rng(cmd.seed)
         self.low, self.high = np.asarray(cmd.workspace_low), np.asarray(cmd.workspace_high)

@@ -41,6 +41,10 @@ class TrainConfig:
     method: str = "structrl"
     sigma: float | None = None  # base noise level; None: the method preset's
     workers: int = 2
+    # rollout simulation: "cpu" (one ManiSkill process per worker), "gpu" (each worker steps
+    # envs_per_worker GPU-vectorised envs as one batch) or "auto" (gpu when the cluster has one)
+    sim_backend: str = "auto"
+    envs_per_worker: int = 64  # GPU backend only; the learner then takes segments_per_update x this
     segment_chunks: int | None = None  # chunks per pushed segment; None: the task preset's
     segments_per_update: int = 8
     total_env_steps: int = 20_000
@@ -65,6 +69,10 @@ class TrainConfig:
         method(self.method, self.sigma)  # validates the method name
         if self.workers < 1 or self.segments_per_update < 1 or self.total_env_steps < 1:
             raise ValueError("workers, segments_per_update and total_env_steps must be >= 1")
+        if self.sim_backend not in ("auto", "cpu", "gpu"):
+            raise ValueError(f"sim_backend must be auto, cpu or gpu, got {self.sim_backend!r}")
+        if self.envs_per_worker < 1:
+            raise ValueError("envs_per_worker must be >= 1")
         if self.eval_every < 1 or self.checkpoint_every < 1:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
 
@@ -172,24 +180,30 @@ class Trainer:
         (self.run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
 
         gpu = 1 if _cluster_has_gpu() else 0
+        sim_gpu = cfg.sim_backend == "gpu" or (cfg.sim_backend == "auto" and gpu)
+        if sim_gpu and not gpu:
+            raise RuntimeError("sim_backend='gpu' but the Ray cluster has no GPU")
+        train_env = replace(self.train_env, backend="gpu", num_envs=cfg.envs_per_worker) if sim_gpu else self.train_env
+        envs = train_env.num_envs
         learner_cfg = LearnerConfig(
             checkpoint=cfg.checkpoint, run_dir=str(self.run_dir), exploration=self.exploration, ppo=cfg.ppo,
-            segments_per_update=cfg.segments_per_update, max_staleness=cfg.max_staleness,
+            segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
             torch_threads=cfg.torch_threads, seed=cfg.seed,
         )  # fmt: skip
         learner = (
             ray.remote(LearnerService)
-            .options(num_cpus=0.5, num_gpus=gpu)
+            .options(num_cpus=0.5, num_gpus=0.5 * gpu if sim_gpu else gpu)  # one GPU: learner + simulators
             .remote(learner_cfg, redis_url=redis_url, run_id=self.run_id)
         )
         ray.get(learner.state.remote())  # the first version is published before workers start
         worker_cfg = WorkerConfig(
-            checkpoint=cfg.checkpoint, env=self.train_env, exploration=self.exploration,
+            checkpoint=cfg.checkpoint, env=train_env, exploration=self.exploration,
             segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness, torch_threads=cfg.torch_threads,
         )  # fmt: skip
         # max_concurrency=2: `ping` answers while `run` collects (two threads in the actor)
-        worker_cls = ray.remote(RolloutWorker).options(num_cpus=0.5, max_restarts=-1, max_task_retries=0,
-                                                       max_concurrency=2)  # fmt: skip
+        worker_gpus = 0.5 / cfg.workers if sim_gpu else 0
+        worker_cls = ray.remote(RolloutWorker).options(num_cpus=0.5, num_gpus=worker_gpus, max_restarts=-1,
+                                                       max_task_retries=0, max_concurrency=2)  # fmt: skip
         workers = [
             worker_cls.remote(worker_cfg, redis_url=redis_url, run_id=self.run_id, index=i, seed=cfg.seed * 1000 + i)
             for i in range(cfg.workers)

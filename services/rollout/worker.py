@@ -72,24 +72,29 @@ class RolloutWorker:
         """Collect and push one segment; returns its summary."""
         self.sync_weights()
         t0 = time.perf_counter()
-        seg, stats, steps = self.collector.collect(self.cfg.segment_chunks)
+        parts = self.collector.collect_all(self.cfg.segment_chunks)  # one per sub-env
         dt = time.perf_counter() - t0
-        seg["env_steps"] = np.asarray(steps, np.int64)
-        seg["ep_return"] = np.asarray(stats.returns, np.float32)
-        seg["ep_success"] = np.asarray(stats.successes, bool)
-        seg["ep_length"] = np.asarray(stats.lengths, np.int64)
-        seg["weight_latency"] = np.asarray(self._latencies, np.float64)
-        self._latencies = []
-        self.queue.push(seg, version=self.version, worker_id=self.name)
         m = self.metrics
+        steps = episodes = 0
+        for i, (seg, stats, env_steps) in enumerate(parts):
+            seg["env_steps"] = np.asarray(env_steps, np.int64)
+            seg["ep_return"] = np.asarray(stats.returns, np.float32)
+            seg["ep_success"] = np.asarray(stats.successes, bool)
+            seg["ep_length"] = np.asarray(stats.lengths, np.int64)
+            seg["weight_latency"] = np.asarray(self._latencies if i == 0 else [], np.float64)
+            self.queue.push(seg, version=self.version, worker_id=self.name)
+            steps += env_steps
+            episodes += len(stats.returns)
+            m.successes.inc(sum(stats.successes))
+            m.segments.inc()
+        self._latencies = []
         m.env_steps.inc(steps)
-        m.episodes.inc(len(stats.returns))
-        m.successes.inc(sum(stats.successes))
-        m.segments.inc()
+        m.episodes.inc(episodes)
         m.policy_version.set(self.version)
         m.steps_per_second.set(steps / dt)
         m.segment_seconds.observe(dt)
-        return {"env_steps": steps, "seconds": dt, "version": self.version, "episodes": len(stats.returns)}
+        return {"env_steps": steps, "seconds": dt, "version": self.version, "episodes": episodes,
+                "segments": len(parts)}  # fmt: skip
 
     def run(self, max_segments: int | None = None) -> int:
         """Collect until the run is no longer 'running' (or max_segments); returns segments pushed."""

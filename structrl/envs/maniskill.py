@@ -7,6 +7,13 @@ numpy with a leading env axis: observations [N, obs_dim], chunks [N, C, D].
 Seeding: every `reset` takes an explicit seed per sub-env. ManiSkill auto-resets without a seed
 draw from the process-wide torch RNG, so forked workers would replay the same initial states;
 we never rely on auto-reset and always pass seeds derived from (worker seed, episode index).
+
+In-hand starts: PlugCharger-v1 lays the charger on the table, which a policy whose gripper is
+held closed (`pd_ee_delta_pose+fixed_gripper`) could never pick up. The paper's
+plug-charger-in starts with the charger in the hand, so in that mode `reset` grasps it first
+with a scripted controller (`PlugChargerGrasp`) and then re-anchors the episode at the grasped
+state: the caller's episode starts there, with step 0, and no pre-grasp step counts toward its
+time limit, its rewards or its success.
 """
 
 from __future__ import annotations
@@ -15,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from structrl.envs.experts import PlugChargerGrasp
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX, ActionGroups, action_groups
 
 # Tasks that need no downloaded assets and that we support and test, with the horizon used for
@@ -30,6 +38,13 @@ TASK_HORIZONS: dict[str, int] = {
 DEFAULT_CONTROL_MODE = "pd_ee_delta_pose"
 # PlugCharger's motion-planned solution keeps the gripper closed on the charger throughout.
 FIXED_GRIPPER_COMMAND = -1.0
+# Tasks whose fixed-gripper mode starts with the object in hand, grasped at reset by a script.
+IN_HAND_START_TASKS = frozenset({"PlugCharger-v1"})
+# Bound on each attempt of the scripted pre-grasp (it takes 36 steps on average, 50 at most
+# over 400 seeds).
+PRE_GRASP_MAX_STEPS = 80
+# How far (m) the charger is moved back towards the robot on each attempt, see `_start_in_hand`.
+PRE_GRASP_RETREATS = (0.0, 0.08)
 
 
 @dataclass(frozen=True)
@@ -141,6 +156,19 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
+def _at_rest(state: dict) -> dict:
+    """A ManiSkill state dict with every velocity zeroed. Rows: actors [p 3, q 4, v 3, w 3],
+    articulations [root p 3, root q 4, root v 3, root w 3, qpos dof, qvel dof]."""
+    out = {group: {name: x.clone() for name, x in entries.items()} for group, entries in state.items()}
+    for x in out.get("actors", {}).values():
+        x[:, 7:] = 0
+    for x in out.get("articulations", {}).values():
+        dof = (x.shape[1] - 13) // 2
+        x[:, 7:13] = 0
+        x[:, 13 + dof :] = 0
+    return out
+
+
 class ChunkedEnv:
     """A ManiSkill env stepped one C x D action chunk at a time."""
 
@@ -163,6 +191,7 @@ class ChunkedEnv:
             )
         self.action_low = low.astype(np.float32)
         self.action_high = high.astype(np.float32)
+        self.in_hand_start = self._fixed_gripper and spec.task in IN_HAND_START_TASKS
         self._obs: dict[str, np.ndarray] | None = None
 
     # -- observations --------------------------------------------------------------------
@@ -191,9 +220,65 @@ class ChunkedEnv:
         seeds = [seeds] if isinstance(seeds, int) else list(seeds)
         if len(seeds) != self.spec.num_envs:
             raise ValueError(f"need {self.spec.num_envs} seeds, got {len(seeds)}")
-        obs, _ = self._env.reset(seed=seeds if len(seeds) > 1 else seeds[0])
+        seed = seeds if len(seeds) > 1 else seeds[0]
+        obs, _ = self._env.reset(seed=seed)
+        if self.in_hand_start:
+            obs = self._start_in_hand(seeds)
         self._obs = self._convert_obs(obs)
         return self._obs
+
+    def _start_in_hand(self, seeds: list[int]):
+        """Grasp PlugCharger's charger with the 7-D controller, then restart the episode there.
+
+        The script steps the physics only (no step count, observation or reward); a second
+        reset with `reset_to_env_states` then restores the grasped state, at rest, with the
+        step counter at 0, and returns its observation through every wrapper. That reset skips
+        the task's episode initialisation, so the goal drawn by the first reset (same seed)
+        stays.
+
+        Where the hand would hit the receptacle (about 1 seed in 100: the charger lies close
+        to it, turned by more than ~45 degrees), the grasp fails; those sub-envs are reset
+        again with the charger moved `PRE_GRASP_RETREATS` m back towards the robot, which only
+        changes where on the table it is picked up. Deterministic given the seeds; raises,
+        naming them, when no attempt grasps.
+        """
+        sim, n = self.sim, self.spec.num_envs
+        seed = seeds if len(seeds) > 1 else seeds[0]
+        retreat = np.zeros(n)
+        held = np.zeros(n, bool)
+        for attempt, shift in enumerate(PRE_GRASP_RETREATS):
+            if attempt > 0:
+                retreat = np.where(held, retreat, shift)
+                # Rebuilt (CPU: one env, ~0.1 s): PhysX keeps contact caches across teleports,
+                # and the charger never left the table, so the failed attempt (its touches of
+                # the receptacle) would carry into this one and make it depend on history.
+                self._env.reset(seed=seed, options={"reconfigure": self.backend == "cpu"})
+                charger = sim.charger.get_state().clone()  # [N, 13]: position, quaternion, velocities
+                charger[:, 0] -= charger.new_tensor(retreat)  # x: towards the robot's base
+                sim.set_state_dict({"actors": {"charger": charger}})
+            script = PlugChargerGrasp(n)
+            for _ in range(PRE_GRASP_MAX_STEPS):
+                if script.done.all():
+                    break
+                action = script(sim)
+                # Physics only: BaseEnv.step would also count the step and render every camera
+                # (seconds per reset in RGB mode). mani-skill is pinned (3.0.1), so the private
+                # method's behaviour is fixed; the re-anchoring reset below observes once.
+                sim._step_action(action[0] if self.backend == "cpu" else action)  # noqa: SLF001
+            held = script.holds(sim)
+            if held.all():
+                break
+        else:
+            failed = [s for s, ok in zip(seeds, held, strict=True) if not ok]
+            raise RuntimeError(
+                f"{self.spec.task}: the scripted pre-grasp of the charger failed for seed(s) {failed} "
+                f"(charger moved back by {list(PRE_GRASP_RETREATS)} m, {PRE_GRASP_MAX_STEPS} steps each); "
+                f"the episode would start without it in hand"
+            )
+        # at rest, like any ManiSkill start (the lift's residual velocities and grasp jitter go)
+        state = _at_rest(sim.get_state_dict())
+        obs, _ = self._env.reset(seed=seed, options={"reset_to_env_states": {"env_states": state}})
+        return obs
 
     def _controller_action(self, action: np.ndarray) -> np.ndarray:
         action = np.clip(action, self.action_low, self.action_high).astype(np.float32)
@@ -265,6 +350,32 @@ class ChunkedEnv:
             steps=steps,
             rewards=rewards,
         )
+
+    def reset_envs(self, env_idx: list[int], seeds: list[int]) -> dict[str, np.ndarray]:
+        """Reset only the sub-envs `env_idx`, each with its own seed; returns every sub-env's
+        observation (the others' are unchanged). The CPU backend's single env resets whole.
+
+        On the GPU backend each sub-env is reset alone: ManiSkill seeds a partial reset's
+        initial state from the first seed it is given, so a batch of seeds would not give each
+        sub-env the state its own seed gives.
+        """
+        if len(env_idx) != len(seeds):
+            raise ValueError(f"need one seed per reset sub-env, got {len(env_idx)} envs and {len(seeds)} seeds")
+        if any(not 0 <= i < self.spec.num_envs for i in env_idx):
+            raise ValueError(f"sub-env indices must be in [0, {self.spec.num_envs}), got {env_idx}")
+        if self.spec.num_envs == 1:
+            return self.reset(list(seeds))
+        if self.in_hand_start:
+            raise NotImplementedError("partial resets of in-hand PlugCharger starts are not supported")
+        import torch
+
+        obs = None
+        for i, seed in zip(env_idx, seeds, strict=True):
+            idx = torch.tensor([i], device=self.sim.device)
+            obs, _ = self._env.reset(seed=int(seed), options={"env_idx": idx})
+        if obs is not None:
+            self._obs = self._convert_obs(obs)
+        return self._obs
 
     def render(self) -> np.ndarray:
         """An RGB frame [H, W, 3] of sub-env 0 (needs render=True at construction)."""

@@ -58,7 +58,11 @@ def test_the_actor_step_does_not_depend_on_the_reward_scale(sft_checkpoint, segm
         )
         before = [p.detach().clone() for p in learner.agent.model.parameters()]
         stats = learner.update(_scaled(segments, k))
-        steps.append(torch.cat([(p.detach() - b).flatten() for p, b in zip(learner.agent.model.parameters(), before)]))
+        steps.append(
+            torch.cat(
+                [(p.detach() - b).flatten() for p, b in zip(learner.agent.model.parameters(), before, strict=True)]
+            )
+        )
         if k > 1:
             assert stats["grad_norm_value"] > 10 * stats["grad_norm_actor"]
     assert steps[0].abs().max() > 0
@@ -76,7 +80,7 @@ def test_the_critic_regresses_returns_in_units_of_their_running_moments(sft_chec
     before = [p.detach().clone() for p in learner.agent.model.parameters()]
     for _ in range(30):
         stats = learner.update(big)
-    assert all(torch.equal(p, b) for p, b in zip(learner.agent.model.parameters(), before))  # critic only
+    assert all(torch.equal(p, b) for p, b in zip(learner.agent.model.parameters(), before, strict=True))  # critic only
     obs = torch.from_numpy(np.stack([s["obs"][:-1] for s in big])).flatten(0, 1)
     values = learner._values(obs)
     ret_std = learner.returns.std
