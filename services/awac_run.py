@@ -22,6 +22,7 @@ import redis
 from services.metrics import AWAC_GAUGES, AWACMetrics, serve
 from services.store import connect
 from services.store.keys import check_name, run_key
+from structrl.checkpoint import is_checkpoint
 
 log = logging.getLogger("structrl.awac")
 
@@ -60,7 +61,7 @@ class AWACCmd:
             check_name("--replay", self.replay)
         if self.method not in ("structrl", "gaussian"):
             raise ValueError(f"--method must be structrl or gaussian (action-space noise), got {self.method!r}")
-        if not (Path(self.checkpoint) / "config.json").is_file():
+        if not is_checkpoint(self.checkpoint):
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
 
     @property

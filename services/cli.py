@@ -34,20 +34,23 @@ def default_demo_dir(task: str, control_mode: str, num: int, seed: int) -> Path:
 # ---------------------------------------------------------------------------- demos
 @dataclass(frozen=True)
 class DemosCmd:
-    """Generate successful demonstrations from ManiSkill's motion-planning solutions."""
+    """Generate successful demonstrations from ManiSkill's motion-planning solutions (or, for
+    PlugCharger-v1's in-hand start, from its scripted corrector)."""
 
     task: str = "PushCube-v1"
     n: int = 10
     seed: int = 0
     control_mode: str = "pd_ee_delta_pose"
     workers: int = 1
+    source: str = "auto"  # planner | corrector | auto (the corrector for in-hand starts)
     out: str | None = None  # default: data/demos/<task>/<mode>-n<N>-seed<S>
 
 
 def run_demos(cmd: DemosCmd) -> Path:
     from structrl.data.demos import generate_demos
 
-    cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode, workers=cmd.workers)
+    cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode,
+                     workers=cmd.workers, source=cmd.source)  # fmt: skip
     out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed)
     bar = _progress(cmd.n, f"demos {cmd.task}")
 

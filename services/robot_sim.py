@@ -74,6 +74,9 @@ class RobotSim:
         self.cmd = cmd
         self.client = client
         self.sleep = sleep
+        # before the first call: a server that is not up yet is retried (and counted)
+        self.stats = {"episodes": 0, "successes": 0, "chunks": 0, "intervened_chunks": 0, "safety_stops": 0,
+                      "acknowledged": 0, "duplicates": 0, "act_retries": 0, "post_retries": 0}  # fmt: skip
         self.info = self._retry(client.policy)
         spec = EnvSpec(task=self.info["task"], control_mode=self.info["control_mode"],
                        max_episode_steps=cmd.max_episode_steps, reward_mode="sparse")  # fmt: skip
@@ -93,8 +96,6 @@ class RobotSim:
         self.low, self.high = np.asarray(cmd.workspace_low), np.asarray(cmd.workspace_high)
         self.pending = _Pending()
         self.fastest: list[tuple[int, int]] = []  # max-heap of (-steps, seed) of the 10 fastest successes
-        self.stats = {"episodes": 0, "successes": 0, "chunks": 0, "intervened_chunks": 0, "safety_stops": 0,
-                      "acknowledged": 0, "duplicates": 0, "act_retries": 0, "post_retries": 0}  # fmt: skip
 
     # -- the network ------------------------------------------------------------------------
     def _retry(self, fn, *args, what: str = "act", **kwargs):

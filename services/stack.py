@@ -25,6 +25,7 @@ import yaml
 
 from services.store.keys import check_name
 from services.store.local_redis import free_port
+from structrl.checkpoint import is_checkpoint
 
 ORDER = ("redis", "learner", "inference", "prometheus")  # started in this order, stopped in reverse
 
@@ -57,7 +58,7 @@ class StackCmd:
             raise ValueError(f"restart needs --service, one of {', '.join(ORDER)}")
         check_name("--run", self.run)
         if self.action == "up":
-            if self.checkpoint is None or not (Path(self.checkpoint) / "config.json").is_file():
+            if self.checkpoint is None or not is_checkpoint(self.checkpoint):
                 raise ValueError(f"stack up needs --checkpoint pointing at a checkpoint, got {self.checkpoint}")
             if self.prometheus and shutil.which("prometheus") is None:
                 raise ValueError("prometheus is not installed (scripts/setup.sh installs it), or pass --no-prometheus")

@@ -161,10 +161,21 @@ def save_checkpoint(
     return path
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint directory, following a `latest` pointer file to the one it names."""
     path = Path(path)
     if path.is_file() and path.name == "latest":
         path = path.parent / path.read_text().strip()
+    return path
+
+
+def is_checkpoint(path: str | Path) -> bool:
+    """A directory with a checkpoint's config (or a `latest` pointer to one)."""
+    return (resolve_checkpoint(path) / "config.json").is_file()
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    path = resolve_checkpoint(path)
     if not path.is_dir():
         raise CheckpointError(f"checkpoint not found: {path}")
     for name in ("model.safetensors", "config.json", "stats.json"):

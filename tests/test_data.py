@@ -139,6 +139,30 @@ def test_bad_demo_config():
         DemoConfig(task="Nope-v1")
     with pytest.raises(ValueError, match="num_demos"):
         DemoConfig(num_demos=0)
+    with pytest.raises(ValueError, match="no scripted corrector for PushCube-v1"):
+        DemoConfig(task="PushCube-v1", source="corrector")
+    with pytest.raises(ValueError, match="starts in hand"):
+        DemoConfig(task="PlugCharger-v1", control_mode="pd_ee_delta_pose+fixed_gripper", source="planner")
+
+
+def test_in_hand_plugcharger_demos_come_from_the_corrector_and_replay(tmp_path):
+    """PlugCharger-v1's 6-D fixed-gripper mode starts with the charger in hand, where the motion
+    planner does not apply: its demos come from the scripted corrector, in 6-D actions, and
+    replay open-loop to success from their seeds."""
+    from structrl.envs import ChunkedEnv, EnvSpec
+
+    mode = "pd_ee_delta_pose+fixed_gripper"
+    out = generate_demos(DemoConfig(task="PlugCharger-v1", control_mode=mode, num_demos=2), tmp_path / "pc")
+    meta = json.loads((out / "trajectory.json").read_text())
+    assert meta["source_type"] == "scripted_corrector"
+    demos = load_demos(out)
+    assert demos.control_mode == mode and len(demos.trajectories) == 2
+    with ChunkedEnv(EnvSpec(task="PlugCharger-v1", control_mode=mode)) as env:
+        for ep, tr in zip(meta["episodes"], demos.trajectories, strict=True):
+            assert tr.actions.shape[1] == 6 and tr.success[-1] and not tr.success[:-1].any()
+            obs = env.reset(ep["reset_kwargs"]["seed"])
+            np.testing.assert_allclose(obs["state"][0], tr.obs[0], atol=1e-5)
+            assert env.step_chunk(tr.actions).success_once[0]
 
 
 def test_ignore_terminations_runs_past_success(pushcube_demos):

@@ -28,6 +28,7 @@ from services.inference.ingest import TransitionSink
 from services.metrics import InferenceMetrics
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.keys import check_name
+from structrl.checkpoint import is_checkpoint
 
 log = logging.getLogger("structrl.inference")
 TOKEN_ENV = "STRUCTRL_API_TOKEN"
@@ -62,7 +63,7 @@ class ServeConfig:
     def __post_init__(self) -> None:
         if self.checkpoint is None and self.run is None:
             raise ValueError("give --checkpoint PATH, --run RUN_ID, or both")
-        if self.checkpoint is not None and not (Path(self.checkpoint) / "config.json").is_file():
+        if self.checkpoint is not None and not is_checkpoint(self.checkpoint):
             raise ValueError(f"checkpoint not found: {self.checkpoint} (expected a directory with config.json)")
         if self.run is not None:
             check_name("--run", self.run)

@@ -26,7 +26,7 @@ import numpy as np
 from structrl.data.io import atomic_dir, sha256_file
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX
-from structrl.envs.maniskill import FIXED_GRIPPER_COMMAND, EnvSpec, make_gym_env
+from structrl.envs.maniskill import FIXED_GRIPPER_COMMAND, IN_HAND_START_TASKS, EnvSpec, make_gym_env
 
 # Conversion may take a few extra steps per planned step; this cap only bounds a runaway.
 _RECORD_STEP_CAP = 2000
@@ -41,6 +41,11 @@ class DemoConfig:
     control_mode: str = "pd_ee_delta_pose"
     workers: int = 1
     max_attempts: int | None = None  # None: 5 x num_demos seeds before giving up
+    # "planner": ManiSkill's motion-planning solution, converted to control_mode; "corrector":
+    # the scripted operator of structrl.envs.experts acting in control_mode (the only source
+    # for a start the planner does not know, e.g. PlugCharger's in-hand start); "auto": the
+    # corrector for in-hand starts, else the planner
+    source: str = "auto"
 
     def __post_init__(self) -> None:
         EnvSpec(task=self.task, control_mode=self.control_mode)  # validates task and mode
@@ -48,10 +53,30 @@ class DemoConfig:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.source not in ("auto", "planner", "corrector"):
+            raise ValueError(f"source must be auto, planner or corrector, got {self.source!r}")
+        if self.resolved_source == "corrector":
+            from structrl.envs.experts import CORRECTORS
+
+            cls = CORRECTORS.get(self.task)
+            if cls is None or cls.control_mode != self.control_mode:
+                have = ", ".join(f"{t} ({c.control_mode})" for t, c in sorted(CORRECTORS.items()))
+                raise ValueError(f"no scripted corrector for {self.task} in {self.control_mode!r} (have: {have})")
+            return
         from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
         if self.task not in MP_SOLUTIONS:
             raise ValueError(f"ManiSkill has no motion-planning solution for {self.task!r}")
+        if self.control_mode.endswith(FIXED_GRIPPER_SUFFIX) and self.task in IN_HAND_START_TASKS:
+            raise ValueError(f"{self.task}'s planner starts from the table; {self.control_mode!r} starts in hand: "
+                             "use source='corrector'")  # fmt: skip
+
+    @property
+    def resolved_source(self) -> str:
+        if self.source != "auto":
+            return self.source
+        in_hand = self.control_mode.endswith(FIXED_GRIPPER_SUFFIX) and self.task in IN_HAND_START_TASKS
+        return "corrector" if in_hand else "planner"
 
 
 @dataclass
@@ -178,6 +203,36 @@ class _Worker:
         )
 
 
+class _CorrectorWorker:
+    """Demos from the scripted operator, stepping the training control mode directly."""
+
+    def __init__(self, cfg: DemoConfig) -> None:
+        from structrl.envs.experts import CORRECTORS
+        from structrl.envs.maniskill import ChunkedEnv
+
+        self.corrector = CORRECTORS[cfg.task]()
+        self.env = ChunkedEnv(EnvSpec(task=cfg.task, control_mode=cfg.control_mode, backend="cpu",
+                                      max_episode_steps=_RECORD_STEP_CAP))  # fmt: skip
+        self.max_steps = EnvSpec(task=cfg.task).horizon
+
+    def __call__(self, seed: int) -> Episode | None:
+        obs = [self.env.reset(seed)["state"][0]]
+        actions, rewards, success = [], [], []
+        for _ in range(self.max_steps):
+            action = np.asarray(self.corrector(self.env.sim), np.float32)
+            o, r, term, trunc, succ = self.env.step(action[None])
+            obs.append(o["state"][0])
+            actions.append(action)
+            rewards.append(float(r[0]))
+            success.append(bool(succ[0]))
+            if succ[0] or term[0] or trunc[0]:
+                break
+        if not success or not success[-1]:
+            return None
+        return Episode(seed=seed, obs=np.stack(obs), actions=np.stack(actions),
+                       rewards=np.asarray(rewards, np.float32), success=np.asarray(success, bool))  # fmt: skip
+
+
 class _ActionLog:
     """Records the joint-position actions the planner sends."""
 
@@ -196,12 +251,12 @@ class _ActionLog:
         return self._env.step(action)
 
 
-_WORKER: _Worker | None = None
+_WORKER: _Worker | _CorrectorWorker | None = None
 
 
 def _init_worker(cfg: DemoConfig) -> None:
     global _WORKER
-    _WORKER = _Worker(cfg)
+    _WORKER = _CorrectorWorker(cfg) if cfg.resolved_source == "corrector" else _Worker(cfg)
 
 
 def _run_seed(seed: int) -> tuple[int, Episode | None]:
@@ -278,7 +333,7 @@ def write_episodes(directory: Path, episodes: list[Episode], cfg: DemoConfig) ->
             "env_id": cfg.task,
             "env_kwargs": {"control_mode": cfg.control_mode, "obs_mode": "state", "sim_backend": "physx_cpu"},
         },
-        "source_type": "motionplanning",
+        "source_type": "motionplanning" if cfg.resolved_source == "planner" else "scripted_corrector",
         "episodes": [
             {
                 "episode_id": i,

@@ -566,3 +566,29 @@ def test_a_swap_to_weights_with_other_normalisation_uses_that_normalisation(chec
         want = Agent.from_config(config).eval()
         want.load_tensors(base.tensors())
         np.testing.assert_allclose(engine.act([req])[0].action[0], reference(want, state, 4)[0], atol=1e-5)
+
+
+def test_robot_sim_waits_for_a_server_that_comes_up_late_and_a_latest_pointer_serves(sft_checkpoint, redis_url):
+    """robot-sim started before its server retries (and counts) until it answers; `serve`
+    accepts a checkpoints/latest pointer as its checkpoint."""
+    from pathlib import Path
+
+    from services.robot_sim import RobotSim, RobotSimCmd
+
+    latest = Path(sft_checkpoint).parent / "latest"
+    cfg = _cfg(checkpoint=str(latest))
+    port = free_port()
+    app = build_app(cfg, redis_url=redis_url)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
+    thread = threading.Thread(target=lambda: (time.sleep(1.0), server.run()), daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{port}"
+        sim = RobotSim(RobotSimCmd(url=url, episodes=1, control_hz=0, intervention_rate=0, max_episode_steps=10),
+                       PolicyClient(url, retries=0, timeout=5.0))  # fmt: skip
+        episode = sim.episode(0)
+        sim.close()
+        assert sim.stats["act_retries"] > 0 and episode["steps"] == 10 and sim.stats["acknowledged"] == 2
+    finally:
+        server.should_exit = True
+        thread.join(20)
