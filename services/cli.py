@@ -286,8 +286,9 @@ def run_quickstart(cmd: QuickstartCmd) -> dict:
     if cmd.train_env_steps > 0:
         from services.train import TrainConfig
 
+        # a short demonstration run: smaller updates than the default, so a few happen
         summary = run_train(TrainConfig(checkpoint=str(ckpt), method=cmd.method, total_env_steps=cmd.train_env_steps,
-                                        eval_every=5, eval_episodes=10, checkpoint_every=10,
+                                        segments_per_update=8, eval_every=5, eval_episodes=10, checkpoint_every=10,
                                         out_dir=str(out / "train")))  # fmt: skip
         run_plot(PlotCmd(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
                          title=f"{cmd.method} on {cmd.task}"))  # fmt: skip

@@ -46,7 +46,9 @@ class TrainConfig:
     sim_backend: str = "auto"
     envs_per_worker: int = 64  # GPU backend only; the learner then takes segments_per_update x this
     segment_chunks: int | None = None  # chunks per pushed segment; None: the task preset's
-    segments_per_update: int = 8
+    # segments (of segment_chunks chunks) per PPO update: 24 x 32 chunks = 768 chunk transitions;
+    # 8 (256 transitions) left the gradient noise-dominated on PushCube (docs/RESULTS.md)
+    segments_per_update: int = 24
     total_env_steps: int = 20_000
     max_iterations: int | None = None
     eval_every: int = 10  # iterations

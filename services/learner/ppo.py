@@ -19,7 +19,10 @@ from structrl.noise import RegularizerWeights, noise_regularizer
 
 @dataclass(frozen=True)
 class PPOConfig:
-    gamma: float = 0.99
+    # per chunk step: 0.95 over C = 5 is ~0.99 per env step. With 0.99 per chunk and rollouts
+    # bootstrapped at the time limit, a PushCube critic kept growing (V 9 -> 164 in 60 updates
+    # while episode returns stayed ~16) and the success curve was unstable (docs/RESULTS.md)
+    gamma: float = 0.95
     lam: float = 0.95
     clip: float = 0.2
     # None: an unclipped value loss. Clipping V to old +- 0.2 lets a fresh critic move 0.2 per
@@ -28,14 +31,14 @@ class PPOConfig:
     normalize_returns: bool = True  # the critic regresses returns scaled by their running moments
     value_coef: float = 0.5
     epochs: int = 4
-    minibatch: int = 64
+    minibatch: int = 128
     # the action-space log-prob is sharp at small sigma (d log p / d x0 ~ 1 / sigma^2): small
     # actor steps, as in the paper's tables (5e-6 to 2e-5)
     actor_lr: float = 5e-6
     value_lr: float = 3e-4
     noise_lr: float = 1e-4
     max_grad_norm: float = 1.0
-    critic_warmup_updates: int = 5  # the first updates fit only the fresh value head
+    critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
     use_regularizer: bool = True
