@@ -10,6 +10,7 @@ from mani_skill.utils.geometry import rotation_conversions as rc
 from structrl.envs.experts import (
     PickCubeCorrector,
     PlugChargerCorrector,
+    corrector_episode,
     matrix_to_euler_xyz,
     matrix_to_rotvec,
     pose_arrays,
@@ -22,17 +23,18 @@ from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 FIXED = "pd_ee_delta_pose+fixed_gripper"
 
 
+def _wins(env, corrector, seeds, steps) -> list[bool]:
+    """Per seed: the episode ended in success with the sparse reward 1 on its last step."""
+    out = []
+    for seed in seeds:
+        ep = corrector_episode(env, corrector, seed, steps)
+        out.append(bool(ep["success"][-1]) and float(ep["rewards"][-1]) == 1.0)
+    return out
+
+
 def test_the_pickcube_corrector_solves_pickcube_from_reset():
-    corrector = PickCubeCorrector()
-    wins = []
     with ChunkedEnv(EnvSpec(task="PickCube-v1", max_episode_steps=100, reward_mode="sparse")) as env:
-        for seed in range(5):
-            env.reset(seed)
-            for _ in range(100):
-                _, reward, terminated, truncated, success = env.step(corrector(env.sim)[None])
-                if terminated[0] or truncated[0]:
-                    break
-            wins.append(bool(success[0]) and float(reward[0]) == 1.0)
+        wins = _wins(env, PickCubeCorrector(), range(5), 100)
     assert sum(wins) == 5, wins
 
 
@@ -92,15 +94,7 @@ def test_the_fixed_gripper_plugcharger_reset_starts_with_the_charger_in_hand(plu
 
 
 def test_the_plugcharger_corrector_solves_plugcharger_from_the_in_hand_start(plug_env):
-    corrector = PlugChargerCorrector()
-    wins = []
-    for seed in range(5):
-        plug_env.reset(seed)
-        for _ in range(100):
-            _, reward, terminated, truncated, success = plug_env.step(corrector(plug_env.sim)[None])
-            if terminated[0] or truncated[0]:
-                break
-        wins.append(bool(success[0]) and float(reward[0]) == 1.0)
+    wins = _wins(plug_env, PlugChargerCorrector(), range(5), 100)
     assert sum(wins) == 5, wins
 
 

@@ -216,21 +216,12 @@ class _CorrectorWorker:
         self.max_steps = EnvSpec(task=cfg.task).horizon
 
     def __call__(self, seed: int) -> Episode | None:
-        obs = [self.env.reset(seed)["state"][0]]
-        actions, rewards, success = [], [], []
-        for _ in range(self.max_steps):
-            action = np.asarray(self.corrector(self.env.sim), np.float32)
-            o, r, term, trunc, succ = self.env.step(action[None])
-            obs.append(o["state"][0])
-            actions.append(action)
-            rewards.append(float(r[0]))
-            success.append(bool(succ[0]))
-            if succ[0] or term[0] or trunc[0]:
-                break
-        if not success or not success[-1]:
+        from structrl.envs.experts import corrector_episode
+
+        ep = corrector_episode(self.env, self.corrector, seed, self.max_steps)
+        if not ep["success"][-1]:
             return None
-        return Episode(seed=seed, obs=np.stack(obs), actions=np.stack(actions),
-                       rewards=np.asarray(rewards, np.float32), success=np.asarray(success, bool))  # fmt: skip
+        return Episode(seed=seed, **ep)
 
 
 class _ActionLog:

@@ -325,3 +325,21 @@ class PlugChargerCorrector:
 
 
 CORRECTORS = {PickCubeCorrector.task: PickCubeCorrector, PlugChargerCorrector.task: PlugChargerCorrector}
+
+
+def corrector_episode(env, corrector, seed: int, max_steps: int) -> dict[str, np.ndarray]:
+    """One episode of `corrector` alone on a ChunkedEnv from `seed`, until success, termination,
+    truncation or `max_steps`: obs [L+1, S], actions [L, D], rewards [L], success [L]."""
+    obs = [env.reset(seed)["state"][0]]
+    actions, rewards, success = [], [], []
+    for _ in range(max_steps):
+        action = np.asarray(corrector(env.sim), np.float32)
+        o, r, term, trunc, succ = env.step(action[None])
+        obs.append(o["state"][0])
+        actions.append(action)
+        rewards.append(float(r[0]))
+        success.append(bool(succ[0]))
+        if succ[0] or term[0] or trunc[0]:
+            break
+    return {"obs": np.stack(obs), "actions": np.stack(actions), "rewards": np.asarray(rewards, np.float32),
+            "success": np.asarray(success, bool)}  # fmt: skip
