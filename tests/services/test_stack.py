@@ -104,8 +104,9 @@ def test_the_stack_learns_from_robot_sim_survives_faults_and_stops_clean(pick_ch
 
         # kill -9 the learner: every acknowledged transition stays, and training resumes
         before = online.inserts()
-        version_before = weights.latest_version()
         os.kill(status(str(d))["pids"]["learner"], signal.SIGKILL)
+        time.sleep(0.5)  # the killed learner may have published up to the moment it died
+        version_before = weights.latest_version()
         restart(str(d), "learner")
         _wait(lambda: (weights.latest_version() or 0) > version_before, "the restarted learner did not publish")
         log = (d / "logs" / "learner.log").read_text()
