@@ -59,6 +59,7 @@ class SFTConfig:
     seed: int = 0
     max_demos: int | None = None  # use only the first N demos (few-shot)
     action_norm: str = "none"  # "none": controller units in [-1, 1]; "zscore": demo mean/std
+    obs_noise: float = 0.0  # std of Gaussian noise on the normalised state per training sample
     resume: bool = True
 
     def __post_init__(self) -> None:
@@ -69,6 +70,8 @@ class SFTConfig:
             raise ValueError(f"SFTConfig.lr must be > 0, got {self.lr}")
         if self.action_norm not in ("none", "zscore"):
             raise ValueError(f"SFTConfig.action_norm must be 'none' or 'zscore', got {self.action_norm!r}")
+        if not self.obs_noise >= 0:
+            raise ValueError(f"SFTConfig.obs_noise must be >= 0, got {self.obs_noise}")
         if self.max_demos is not None and self.max_demos < 1:
             raise ValueError(f"SFTConfig.max_demos must be >= 1, got {self.max_demos}")
 
@@ -169,7 +172,10 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         x0 = chunks[idx]
         x1 = torch.randn(x0.shape, generator=generator)
         t = sample_flow_time(len(idx), generator=generator)
-        ctx = model.encode(Observation(state=obs[idx]))
+        state = obs[idx]
+        if cfg.obs_noise > 0:  # states near, not on, the demos: fewer compounding errors off them
+            state = state + cfg.obs_noise * torch.randn(state.shape, generator=generator)
+        ctx = model.encode(Observation(state=state))
         loss = flow_matching_loss(model, ctx, x0, x1=x1, t=t, mask=pad[idx]).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -86,3 +86,24 @@ def test_corrupt_checkpoint_is_rejected(tmp_path, pushcube_demos):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="not found"):
         load_checkpoint(tmp_path / "missing")
+
+
+def test_state_noise_augmentation_perturbs_the_states_the_model_sees(tmp_path, pushcube_demos, monkeypatch):
+    from structrl.models import TransformerFlow
+
+    seen: list[torch.Tensor] = []
+    encode = TransformerFlow.encode
+
+    def recording_encode(self, obs):
+        seen.append(obs.state.detach().clone())
+        return encode(self, obs)
+
+    monkeypatch.setattr(TransformerFlow, "encode", recording_encode)
+    train_sft(_cfg(pushcube_demos, tmp_path / "clean", steps=1, batch_size=64))
+    train_sft(_cfg(pushcube_demos, tmp_path / "noisy", steps=1, batch_size=64, obs_noise=0.5))
+    clean, noisy = seen
+    # the first step draws the same minibatch in both runs; the difference is the added noise
+    z = (noisy - clean) / 0.5
+    assert abs(z.mean().item()) < 0.1 and abs(z.std().item() - 1) < 0.1
+    with pytest.raises(ValueError, match="obs_noise"):
+        SFTConfig(obs_noise=-0.1)
