@@ -328,8 +328,7 @@ class FlowSDEScheme(ExplorationScheme):
         """(mean, sigma [B,C,D], rho or None) of the stochastic transition from step k."""
         times = flow_times(self.denoise_steps)
         t, t_next = times[k], times[k + 1]
-        tt = torch.full((x.shape[0],), t, dtype=x.dtype, device=x.device)
-        v, h = model.velocity(x, tt, ctx)
+        v, h = model.velocity(x, torch.tensor(t, dtype=x.dtype, device=x.device), ctx)
         mean, std = flow_sde_moments(x, v, t, t - t_next, t_next, self.config.noise_level)
         if self.noise is None:
             return mean, torch.full_like(mean, std), None

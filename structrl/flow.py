@@ -48,8 +48,7 @@ def euler_step(
     model: FlowModel, x_t: torch.Tensor, t: float, delta: float, ctx: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """One Euler step from time t: (x_{t-delta}, v, h)."""
-    tt = torch.full((x_t.shape[0],), t, dtype=x_t.dtype, device=x_t.device)
-    v, h = model.velocity(x_t, tt, ctx)
+    v, h = model.velocity(x_t, torch.tensor(t, dtype=x_t.dtype, device=x_t.device), ctx)
     return x_t - delta * v, v, h
 
 

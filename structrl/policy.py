@@ -39,7 +39,7 @@ class FlowPolicy:
         rgb = torch.from_numpy(obs["rgb"]).to(self.device) if "rgb" in obs else None
         return Observation(state=st, rgb=rgb)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None) -> np.ndarray:
         """Clean action chunk [N, C, D] in the env's action units."""
         ctx = self.model.encode(self.observation(obs))

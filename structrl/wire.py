@@ -18,6 +18,10 @@ DTYPES: dict[str, np.dtype] = {
     name: np.dtype(name)
     for name in ("float16", "float32", "float64", "int8", "int16", "int32", "int64", "uint8", "bool")
 }
+# dtype -> its wire name and the little-endian dtype it travels as. Looked up by dtype object:
+# numpy's `dtype.name` is a Python-level property, slow enough to show in a server's profile.
+_NATIVE_NAMES: dict[np.dtype, str] = {d: n for n, d in DTYPES.items()}
+_WIRE: dict[str, np.dtype] = {n: d.newbyteorder("<") if d.itemsize > 1 else d for n, d in DTYPES.items()}
 ARRAY_KEYS = frozenset(("dtype", "shape", "data"))
 MAX_DEPTH = 16  # nesting a well-formed message never needs; guards the recursive walk
 
@@ -26,19 +30,22 @@ class WireError(ValueError):
     """Bytes that cannot be decoded, or values that cannot be encoded; the message names the field."""
 
 
-def _wire_dtype(dtype: np.dtype) -> np.dtype:
-    # Always little-endian on the wire, so a big-endian producer and a little-endian consumer agree.
-    return dtype.newbyteorder("<") if dtype.itemsize > 1 else dtype
+def _dtype_name(dtype: np.dtype) -> str | None:
+    name = _NATIVE_NAMES.get(dtype)
+    if name is None and dtype.byteorder not in ("=", "|"):  # a non-native byte order: same type?
+        name = _NATIVE_NAMES.get(dtype.newbyteorder("="))
+    return name
 
 
 def encode_array(name: str, value: np.ndarray) -> dict:
     """The wire map of one array (any shape, including 0-d and empty)."""
     arr = np.asarray(value)
-    dtype = DTYPES.get(arr.dtype.name)
-    if dtype is None:
+    dtype_name = _dtype_name(arr.dtype)
+    if dtype_name is None:
         raise WireError(f"field {name!r}: dtype {arr.dtype} is not supported (allowed: {', '.join(DTYPES)})")
-    arr = arr.astype(_wire_dtype(dtype), order="C", copy=False)  # keeps 0-d arrays 0-d
-    return {"dtype": dtype.name, "shape": list(arr.shape), "data": arr.tobytes()}
+    # Always little-endian on the wire, so a big-endian producer and a little-endian consumer agree.
+    arr = arr.astype(_WIRE[dtype_name], order="C", copy=False)  # keeps 0-d arrays 0-d
+    return {"dtype": dtype_name, "shape": list(arr.shape), "data": arr.tobytes()}
 
 
 def decode_array(name: str, entry: object) -> np.ndarray:
@@ -60,10 +67,10 @@ def decode_array(name: str, entry: object) -> np.ndarray:
     expected = math.prod(shape) * dtype.itemsize
     if len(data) != expected:
         raise WireError(
-            f"field {name!r}: {len(data)} bytes do not match shape {shape} of {dtype.name} ({expected} bytes)"
+            f"field {name!r}: {len(data)} bytes do not match shape {shape} of {dtype_name} ({expected} bytes)"
         )
     # A copy: frombuffer over `bytes` is read-only, which torch.from_numpy and in-place ops reject.
-    return np.frombuffer(data, dtype=_wire_dtype(dtype)).reshape(shape).astype(dtype, copy=True)
+    return np.frombuffer(data, dtype=_WIRE[dtype_name]).reshape(shape).astype(dtype, copy=True)
 
 
 def _is_array_map(obj: dict) -> bool:

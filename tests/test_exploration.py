@@ -86,7 +86,7 @@ def test_replay_runs_only_the_last_n_steps():
     original = model.velocity
 
     def counting(x, t, ctx):
-        calls.append(float(t[0]))
+        calls.append(float(t.reshape(-1)[0]))
         return original(x, t, ctx)
 
     model.velocity = counting

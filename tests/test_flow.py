@@ -107,3 +107,20 @@ def test_flow_matching_loss_is_zero_for_the_true_field():
     x1 = torch.randn(8, 3, 2)
     loss = flow_matching_loss(model, None, c.expand(8, 3, 2), x1=x1, t=torch.rand(8) * 0.9 + 0.1)
     assert loss.abs().max().item() < 1e-10
+
+
+def test_transformer_velocity_with_one_shared_time_matches_a_time_per_row():
+    # samplers pass a 0-d t, embedded once and broadcast; the reference is t repeated per row
+    cfg = FlowModelConfig(state_dim=9, action_dim=7, chunk_size=5, width=32, depth=2, heads=2)
+    model = TransformerFlow(cfg).eval()
+    torch.nn.init.normal_(model.modulation.weight, std=0.1)  # zero-init would hide the time path
+    g = torch.Generator().manual_seed(3)
+    ctx = model.encode(Observation(state=torch.randn(6, 9, generator=g)))
+    x = torch.randn(6, 5, 7, generator=g)
+    for t in (1.0, 0.5, 0.25):
+        v0, h0 = model.velocity(x, torch.tensor(t), ctx)
+        v1, h1 = model.velocity(x, torch.full((6,), t), ctx)
+        torch.testing.assert_close(v0, v1, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(h0, h1, rtol=1e-5, atol=1e-6)
+    v_early, v_late = (model.velocity(x, torch.tensor(t), ctx)[0] for t in (1.0, 0.25))
+    assert not torch.allclose(v_early, v_late)

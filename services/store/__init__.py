@@ -9,7 +9,14 @@ from services.store.local_redis import RedisServerError, connect, local_redis_se
 from services.store.registry import STATUSES, RunRegistry
 from services.store.replay import MixedSampler, ReplayBuffer
 from services.store.rollouts import RolloutBatch, RolloutQueue
-from services.store.serialize import SerializationError, pack_arrays, pack_tensors, unpack_arrays, unpack_tensors
+from services.store.serialize import (
+    SerializationError,
+    pack_arrays,
+    pack_rows,
+    pack_tensors,
+    unpack_arrays,
+    unpack_tensors,
+)
 from services.store.weights import WeightInfo, WeightStore, WeightStoreError
 
 __all__ = [
@@ -27,6 +34,7 @@ __all__ = [
     "connect",
     "local_redis_server",
     "pack_arrays",
+    "pack_rows",
     "pack_tensors",
     "unpack_arrays",
     "unpack_tensors",

@@ -22,7 +22,7 @@ import numpy as np
 import redis
 
 from services.store.keys import check_name, key
-from services.store.serialize import pack_arrays, unpack_arrays
+from services.store.serialize import pack_arrays, pack_rows, unpack_arrays
 from structrl.wire import DTYPES
 
 # KEYS: inserts, schema, ids, slot_ids, capacity. ARGV: capacity, schema JSON, slot key prefix,
@@ -203,7 +203,7 @@ class ReplayBuffer:
     def _add_records(
         self, schema: Schema, arrays: dict[str, np.ndarray], n: int, ids: list[str] | None
     ) -> tuple[int, list[bool]]:
-        records = [pack_arrays({k: a[i] for k, a in arrays.items()}) for i in range(n)]
+        records = pack_rows(arrays)
         # Several script calls for a large batch keep each command well under Redis's query
         # buffer limit; every call carries the same, already validated schema.
         inserts, flags, start = 0, [], 0

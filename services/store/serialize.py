@@ -3,7 +3,8 @@
 Two formats, both safe to decode from an untrusted peer:
 - `pack_arrays` / `unpack_arrays`: a msgpack map of named numpy arrays, each stored as
   (dtype name, shape, raw little-endian bytes), plus a JSON-like `meta` map. Used for rollout
-  batches and replay records (numpy on both sides, no torch needed by a robot client).
+  batches and replay records (numpy on both sides, no torch needed by a robot client);
+  `pack_rows` packs one such record per row of a batch.
 - `pack_tensors` / `unpack_tensors`: safetensors bytes for torch weight dicts.
 
 Wire layout of `pack_arrays` (format 1):
@@ -42,6 +43,34 @@ def pack_arrays(arrays: Mapping[str, np.ndarray], meta: dict | None = None) -> b
         return msgpack.packb({"format": FORMAT, "meta": meta or {}, "arrays": encoded}, use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as e:
         raise SerializationError(f"meta cannot be encoded as msgpack: {e}") from None
+
+
+def pack_rows(arrays: Mapping[str, np.ndarray]) -> list[bytes]:
+    """`pack_arrays({name: a[i]})` for every row i of arrays sharing a leading axis, byte for
+    byte, converting each array to its wire layout once instead of once per row (a replay
+    write of a 512-transition batch packs 512 records)."""
+    columns: list[tuple[str, str, list[int], bytes, int]] = []
+    n: int | None = None
+    for name, value in arrays.items():
+        if not isinstance(name, str):
+            raise SerializationError(f"array names must be str, got {name!r}")
+        whole = encode_array(name, value)
+        if not whole["shape"]:
+            raise SerializationError(f"field {name!r}: a 0-d array has no rows")
+        rows = whole["shape"][0]
+        if n is not None and rows != n:
+            raise SerializationError(f"field {name!r}: {rows} rows, but the other arrays have {n}")
+        n = rows
+        columns.append((name, whole["dtype"], whole["shape"][1:], whole["data"], len(whole["data"]) // max(rows, 1)))
+    packer = msgpack.Packer(use_bin_type=True)
+    return [
+        packer.pack({
+            "format": FORMAT, "meta": {},
+            "arrays": {name: {"dtype": dtype, "shape": list(shape), "data": data[i * size : (i + 1) * size]}
+                       for name, dtype, shape, data, size in columns},
+        })
+        for i in range(n or 0)
+    ]  # fmt: skip
 
 
 def unpack_arrays(data: bytes) -> tuple[dict[str, np.ndarray], dict]:

@@ -3,8 +3,10 @@
 A model exposes
 - `encode(obs) -> ctx`: observation features, computed once per chunk and reused by every
   denoising step (for a VLA, the VLM prefix / KV cache);
-- `velocity(x_t [B,C,D], t [B], ctx) -> (v [B,C,D], h [B,C,d_h])`: the velocity and the
-  decoder's hidden per chunk position (h feeds the structured-noise head);
+- `velocity(x_t [B,C,D], t [B] or 0-d, ctx) -> (v [B,C,D], h [B,C,d_h])`: the velocity and the
+  decoder's hidden per chunk position (h feeds the structured-noise head); samplers pass one
+  0-d time for the whole batch (an adapter that needs rows can `t.expand(B)`), training passes
+  a time per row;
 - `chunk_size`, `action_dim`, `action_groups`, `hidden_dim`, and `context_dim` (the width of
   `pooled(ctx)`, read by value heads and critics).
 """
@@ -56,7 +58,8 @@ class FlowModel(nn.Module, abc.ABC):
 
     @abc.abstractmethod
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(v [B,C,D], h [B,C,hidden_dim]) at noised chunk x_t and flow time t [B]."""
+        """(v [B,C,D], h [B,C,hidden_dim]) at noised chunk x_t and flow time t: [B] per row, or
+        0-d for one time shared by the batch."""
 
     def pooled(self, ctx: torch.Tensor) -> torch.Tensor:
         """A single feature vector [B, context_dim] per observation (value heads read this)."""

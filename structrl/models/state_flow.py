@@ -125,8 +125,11 @@ class TransformerFlow(FlowModel):
         return torch.cat(tokens, dim=1)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        b, c, _ = x_t.shape
-        temb = self.time_mlp(timestep_embedding(t.expand(b) if t.ndim == 0 else t, self.hidden_dim))
+        c = x_t.shape[1]
+        # A 0-d t (one time for the whole batch, as in every sampler) is embedded once and its
+        # modulation broadcast over the rows: the same values, without B copies of the
+        # [W] -> [6 W depth] projection, which is ~10% of a batch's FLOPs.
+        temb = self.time_mlp(timestep_embedding(t.reshape(1) if t.ndim == 0 else t, self.hidden_dim))
         mods = self.modulation(temb)[:, None].chunk(len(self.blocks), dim=-1)
         x = torch.cat([ctx, self.action_in(x_t) + self.pos_emb[:, :c]], dim=1)
         for block, mod in zip(self.blocks, mods, strict=True):

@@ -25,6 +25,7 @@ from services.store import (
     connect,
     local_redis_server,
     pack_arrays,
+    pack_rows,
     pack_tensors,
     unpack_arrays,
     unpack_tensors,
@@ -63,6 +64,22 @@ def test_pack_arrays_normalises_layout_and_byte_order():
     assert out["a"].dtype == np.float32 and out["a"].dtype.isnative
     np.testing.assert_array_equal(out["a"], arr.astype(np.float32))
     assert out["b"].shape == () and out["b"] == 2.5
+
+
+def test_pack_rows_is_pack_arrays_of_each_row_byte_for_byte():
+    rng = np.random.default_rng(1)
+    arrays = {name: _random_array(np.dtype(name), (6, 2, 3), rng) for name in DTYPES}
+    arrays["big_endian_strided"] = np.arange(36, dtype=">f4").reshape(6, 6)[:, ::2]
+    arrays["flat"] = np.arange(6, dtype=np.int64)
+    rows = pack_rows(arrays)
+    assert rows == [pack_arrays({k: a[i] for k, a in arrays.items()}) for i in range(6)]
+    assert pack_rows({"x": np.zeros((0, 3), np.float32)}) == []
+    with pytest.raises(SerializationError, match="'b': 4 rows"):
+        pack_rows({"a": np.zeros(3), "b": np.zeros(4)})
+    with pytest.raises(SerializationError, match="0-d"):
+        pack_rows({"a": np.float32(1)})
+    with pytest.raises(SerializationError, match="not supported"):
+        pack_rows({"a": np.zeros(3, np.uint16)})
 
 
 def test_unpack_rejects_truncated_and_garbage():
