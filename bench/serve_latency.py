@@ -51,7 +51,8 @@ def _pct(xs, q) -> float:
     return float(np.percentile(np.asarray(xs) * 1e3, q))
 
 
-def model_forward_ms(checkpoint: str, n: int, threads: int) -> float:
+def model_forward_ms(checkpoint: str, n: int, threads: int, requests: int = 1) -> float:
+    """p50 of the engine's forward for `requests` one-row requests batched together, in-process."""
     import torch
 
     from services.inference.engine import PolicyEngine
@@ -62,12 +63,13 @@ def model_forward_ms(checkpoint: str, n: int, threads: int) -> float:
     engine = PolicyEngine(Agent.from_checkpoint(checkpoint), version=0)
     req = ActRequest(state=np.zeros((1, engine.spec.obs_dim), np.float32), rgb=None, explore=True, seed=None,
                      batched=False)  # fmt: skip
-    for _ in range(50):
-        engine.act([req])
+    batch = [req] * requests
+    for _ in range(20):
+        engine.act(batch)
     ts = []
     for _ in range(n):
         t0 = time.perf_counter()
-        engine.act([req])
+        engine.act(batch)
         ts.append(time.perf_counter() - t0)
     return _pct(ts, 50)
 
@@ -215,6 +217,10 @@ def main() -> None:
                             "gil_switch_ms": args.gil_switch_ms, "server_cpus": sorted(server_cpus),
                             "client_cpus": sorted(client_cpus)}  # fmt: skip
             result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads)
+            # the floor under the 32-client latency: one forward of a full batch, with no server
+            result[f"model_forward_batch{args.clients}_p50_ms"] = model_forward_ms(
+                ckpt, max(20, args.requests // 8), args.threads, requests=args.clients
+            )
             for wire in ("json", "msgpack"):
                 result[f"batch1_{wire}"] = serial(url, info["obs_dim"], args.requests, wire)
             per = max(8, 4 * args.requests // args.clients)
@@ -231,7 +237,8 @@ def main() -> None:
     result["concurrency_p99_ratio"] = cc["p99_ms"] / one["p99_ms"]
     print(json.dumps(result, indent=2))
     print(
-        f"model forward p50 {result['model_forward_p50_ms']:.2f} ms; PolicyClient batch-1 (msgpack): server p50 "
+        f"model forward p50 {result['model_forward_p50_ms']:.2f} ms (batch of {args.clients}: "
+        f"{result[f'model_forward_batch{args.clients}_p50_ms']:.2f} ms); PolicyClient batch-1 (msgpack): server p50 "
         f"{b1['server_p50_ms']:.2f} ms, round trip p50 {b1['p50_ms']:.2f} / p99 {b1['p99_ms']:.2f} ms; json round "
         f"trip p50 {result['batch1_json']['p50_ms']:.2f} / p99 {result['batch1_json']['p99_ms']:.2f} ms"
     )

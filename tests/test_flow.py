@@ -124,3 +124,40 @@ def test_transformer_velocity_with_one_shared_time_matches_a_time_per_row():
         torch.testing.assert_close(h0, h1, rtol=1e-5, atol=1e-6)
     v_early, v_late = (model.velocity(x, torch.tensor(t), ctx)[0] for t in (1.0, 0.25))
     assert not torch.allclose(v_early, v_late)
+
+
+def test_transformer_velocity_matches_a_plain_adaln_transformer():
+    # reference: the textbook adaLN-modulated pre-norm block, written out op by op from the
+    # model's own weights (no fused multiply-adds, modulation per row)
+    cfg = FlowModelConfig(state_dim=9, action_dim=7, chunk_size=5, width=32, depth=2, heads=2)
+    model = TransformerFlow(cfg).eval()
+    torch.nn.init.normal_(model.modulation.weight, std=0.1)
+    g = torch.Generator().manual_seed(4)
+    ctx = model.encode(Observation(state=torch.randn(3, 9, generator=g)))
+    x_t, t = torch.randn(3, 5, 7, generator=g), torch.tensor([0.9, 0.5, 0.1])
+
+    def reference():
+        from torch.nn import functional as F
+
+        from structrl.models.state_flow import timestep_embedding
+
+        w = cfg.width
+        temb = model.time_mlp(timestep_embedding(t, w))
+        x = torch.cat([ctx, model.action_in(x_t) + model.pos_emb], dim=1)
+        for i, blk in enumerate(model.blocks):
+            s1, b1, g1, s2, b2, g2 = model.modulation(temb)[:, None, 6 * w * i : 6 * w * (i + 1)].chunk(6, dim=-1)
+            y = F.layer_norm(x, (w,)) * (1 + s1) + b1
+            q, k, v = blk.qkv(y).chunk(3, dim=-1)
+            heads = [slice(h * w // 2, (h + 1) * w // 2) for h in range(2)]
+            att = torch.cat([torch.softmax(q[..., s] @ k[..., s].transpose(1, 2) / (w // 2) ** 0.5, -1) @ v[..., s]
+                             for s in heads], dim=-1)  # fmt: skip
+            x = x + (1 + g1) * blk.proj(att)
+            x = x + (1 + g2) * blk.mlp(F.layer_norm(x, (w,)) * (1 + s2) + b2)
+        h = model.norm_out(x[:, -5:])
+        return model.action_out(h), h
+
+    with torch.no_grad():
+        v, h = model.velocity(x_t, t, ctx)
+        v_ref, h_ref = reference()
+    torch.testing.assert_close(v, v_ref, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(h, h_ref, rtol=1e-5, atol=1e-5)

@@ -66,23 +66,23 @@ class _Block(nn.Module):
     def __init__(self, width: int, heads: int, mlp_ratio: float) -> None:
         super().__init__()
         self.heads = heads
-        self.norm1 = nn.LayerNorm(width, elementwise_affine=False)
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
-        self.norm2 = nn.LayerNorm(width, elementwise_affine=False)
         hidden = int(width * mlp_ratio)
         self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, width))
 
     def forward(self, x: torch.Tensor, mod: torch.Tensor) -> torch.Tensor:
-        """x [B, N, W]; mod [B, 1, 6W]: this block's shift/scale/gate from the time embedding."""
+        """x [B, N, W]; mod [B or 1, 1, 6W]: this block's (1 + scale, shift, 1 + gate) x 2 from the
+        time embedding (`TransformerFlow.velocity` adds the ones). Fused multiply-adds: at acting
+        batch sizes each op's dispatch costs more than its arithmetic."""
         b, n, w = x.shape
         s1, b1, g1, s2, b2, g2 = mod.chunk(6, dim=-1)
-        y = self.norm1(x) * (1 + s1) + b1
+        y = torch.addcmul(b1, F.layer_norm(x, (w,)), s1)
         q, k, v = self.qkv(y).view(b, n, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
         att = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(b, n, w)
-        x = x + (1 + g1) * self.proj(att)
-        y = self.norm2(x) * (1 + s2) + b2
-        return x + (1 + g2) * self.mlp(y)
+        x = torch.addcmul(x, g1, self.proj(att))
+        y = torch.addcmul(b2, F.layer_norm(x, (w,)), s2)
+        return torch.addcmul(x, g2, self.mlp(y))
 
 
 class TransformerFlow(FlowModel):
@@ -111,6 +111,9 @@ class TransformerFlow(FlowModel):
         self.modulation = nn.Linear(w, 6 * w * config.depth)
         nn.init.zeros_(self.modulation.weight)
         nn.init.zeros_(self.modulation.bias)
+        # 1 at every block's scale and gate entries, 0 at its shifts: the blocks take 1 + scale
+        ones = torch.tensor([1.0, 0.0, 1.0, 1.0, 0.0, 1.0]).repeat_interleave(w).repeat(config.depth)
+        self.register_buffer("_mod_ones", ones, persistent=False)
         self.norm_out = nn.LayerNorm(w)
         self.action_out = nn.Linear(w, config.action_dim)
 
@@ -130,7 +133,7 @@ class TransformerFlow(FlowModel):
         # modulation broadcast over the rows: the same values, without B copies of the
         # [W] -> [6 W depth] projection, which is ~10% of a batch's FLOPs.
         temb = self.time_mlp(timestep_embedding(t.reshape(1) if t.ndim == 0 else t, self.hidden_dim))
-        mods = self.modulation(temb)[:, None].chunk(len(self.blocks), dim=-1)
+        mods = (self.modulation(temb) + self._mod_ones)[:, None].chunk(len(self.blocks), dim=-1)
         x = torch.cat([ctx, self.action_in(x_t) + self.pos_emb[:, :c]], dim=1)
         for block, mod in zip(self.blocks, mods, strict=True):
             x = block(x, mod)
