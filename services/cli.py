@@ -27,8 +27,10 @@ def _progress(total: int, desc: str):
     return tqdm(total=total, desc=desc, dynamic_ncols=True, file=sys.stderr)
 
 
-def default_demo_dir(task: str, control_mode: str, num: int, seed: int) -> Path:
-    return Path("data/demos") / task / f"{control_mode}-n{num}-seed{seed}"
+def default_demo_dir(task: str, control_mode: str, num: int, seed: int, source: str = "planner") -> Path:
+    """data/demos/<task>/<mode>-n<N>-seed<S>, with "-corrector" after the mode for the scripted corrector's."""
+    tag = "" if source == "planner" else f"-{source}"
+    return Path("data/demos") / task / f"{control_mode}{tag}-n{num}-seed{seed}"
 
 
 # ---------------------------------------------------------------------------- demos
@@ -43,7 +45,7 @@ class DemosCmd:
     control_mode: str = "pd_ee_delta_pose"
     workers: int = 1
     source: str = "auto"  # planner | corrector | auto (the corrector for in-hand starts)
-    out: str | None = None  # default: data/demos/<task>/<mode>-n<N>-seed<S>
+    out: str | None = None  # default: data/demos/<task>/<mode>[-corrector]-n<N>-seed<S>
 
 
 def run_demos(cmd: DemosCmd) -> Path:
@@ -51,7 +53,8 @@ def run_demos(cmd: DemosCmd) -> Path:
 
     cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode,
                      workers=cmd.workers, source=cmd.source)  # fmt: skip
-    out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed)
+    out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed,
+                                                         cfg.resolved_source)  # fmt: skip
     bar = _progress(cmd.n, f"demos {cmd.task}")
 
     def on_progress(ok: int, attempts: int) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -88,6 +89,19 @@ def test_generation_is_deterministic_by_seed(tmp_path, pushcube_demos):
         for k in a:
             np.testing.assert_array_equal(a[k]["actions"][:], b[k]["actions"][:])
             np.testing.assert_array_equal(a[k]["obs"][:], b[k]["obs"][:])
+
+
+def test_demos_of_another_config_are_not_replaced(tmp_path, pushcube_demos):
+    import shutil
+
+    out = Path(shutil.copytree(pushcube_demos, tmp_path / "demos"))
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    with pytest.raises(FileExistsError, match=r"num_demos: 3 there, 2 here.*seed: 0 there, 5 here"):
+        generate_demos(DemoConfig(task="PushCube-v1", num_demos=2, seed=5), out)
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    # the same config regenerates in place (worker count is not part of what the demos are)
+    generate_demos(DemoConfig(task="PushCube-v1", num_demos=3, seed=0, workers=2), out)
+    assert len(load_demos(out).trajectories) == 3
 
 
 def test_interrupted_generation_leaves_nothing_complete(tmp_path):
@@ -183,3 +197,14 @@ def test_ignore_terminations_runs_past_success(pushcube_demos):
         a, b = ends.step_chunk(tr.actions), runs_on.step_chunk(tr.actions)
     assert a.terminated[0] and a.success_once[0]
     assert not b.done[0] and b.success_once[0] and b.steps[0] == len(tr.actions)
+
+
+def test_default_demo_dirs_name_the_corrector():
+    from services.cli import default_demo_dir
+
+    assert str(default_demo_dir("PickCube-v1", "pd_ee_delta_pose", 10, 0)) == (
+        "data/demos/PickCube-v1/pd_ee_delta_pose-n10-seed0"
+    )
+    assert str(default_demo_dir("PickCube-v1", "pd_ee_delta_pose", 10, 0, "corrector")) == (
+        "data/demos/PickCube-v1/pd_ee_delta_pose-corrector-n10-seed0"
+    )

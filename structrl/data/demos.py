@@ -269,13 +269,35 @@ def iter_demos(cfg: DemoConfig) -> Iterator[tuple[int, Episode | None]]:
         pool.terminate()
 
 
+def _check_replaceable(out_dir: Path, cfg: DemoConfig) -> None:
+    manifest = out_dir / "manifest.json"
+    if not manifest.exists():
+        return
+    try:
+        old = json.loads(manifest.read_text()).get("config", {})
+    except (OSError, ValueError, AttributeError):
+        old = {}
+    new = asdict(cfg)
+    differ = sorted(k for k in set(old) | set(new) if k != "workers" and old.get(k) != new.get(k))
+    if differ:
+        changes = ", ".join(f"{k}: {old.get(k)!r} there, {new.get(k)!r} here" for k in differ)
+        raise FileExistsError(
+            f"{out_dir} holds demos of another config ({changes}); choose another output directory or remove it"
+        )
+
+
 def generate_demos(
     cfg: DemoConfig,
     out_dir: str | Path,
     *,
     on_progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """Generate `cfg.num_demos` successful demos into `out_dir` (atomically); returns it."""
+    """Generate `cfg.num_demos` successful demos into `out_dir` (atomically); returns it.
+
+    Refuses, before any work, to replace a demo set that another config wrote there (say the
+    planner's demos when this one asks for the corrector's); the same config regenerates it.
+    """
+    _check_replaceable(Path(out_dir), cfg)
     episodes: list[Episode] = []
     attempts = 0
     start = time.perf_counter()
