@@ -27,9 +27,13 @@ def _progress(total: int, desc: str):
     return tqdm(total=total, desc=desc, dynamic_ncols=True, file=sys.stderr)
 
 
-def default_demo_dir(task: str, control_mode: str, num: int, seed: int, source: str = "planner") -> Path:
-    """data/demos/<task>/<mode>-n<N>-seed<S>, with "-corrector" after the mode for the scripted corrector's."""
+def default_demo_dir(
+    task: str, control_mode: str, num: int, seed: int, source: str = "planner", action_noise: float = 0.0
+) -> Path:
+    """data/demos/<task>/<mode>-n<N>-seed<S>, with "-corrector" (and "-noise<s>") after the mode
+    for the scripted corrector's."""
     tag = "" if source == "planner" else f"-{source}"
+    tag += f"-noise{action_noise:g}" if action_noise > 0 else ""
     return Path("data/demos") / task / f"{control_mode}{tag}-n{num}-seed{seed}"
 
 
@@ -45,6 +49,7 @@ class DemosCmd:
     control_mode: str = "pd_ee_delta_pose"
     workers: int = 1
     source: str = "auto"  # planner | corrector | auto (the corrector for in-hand starts)
+    action_noise: float = 0.0  # corrector only: executed pos/rot actions get this noise, labels do not (DART)
     out: str | None = None  # default: data/demos/<task>/<mode>[-corrector]-n<N>-seed<S>
 
 
@@ -52,9 +57,9 @@ def run_demos(cmd: DemosCmd) -> Path:
     from structrl.data.demos import generate_demos
 
     cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode,
-                     workers=cmd.workers, source=cmd.source)  # fmt: skip
+                     workers=cmd.workers, source=cmd.source, action_noise=cmd.action_noise)  # fmt: skip
     out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed,
-                                                         cfg.resolved_source)  # fmt: skip
+                                                         cfg.resolved_source, cfg.action_noise)  # fmt: skip
     bar = _progress(cmd.n, f"demos {cmd.task}")
 
     def on_progress(ok: int, attempts: int) -> None:

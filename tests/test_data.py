@@ -208,3 +208,40 @@ def test_default_demo_dirs_name_the_corrector():
     assert str(default_demo_dir("PickCube-v1", "pd_ee_delta_pose", 10, 0, "corrector")) == (
         "data/demos/PickCube-v1/pd_ee_delta_pose-corrector-n10-seed0"
     )
+
+
+def test_dart_corrector_demos_record_clean_actions_along_noisy_executions(tmp_path):
+    """With action_noise the env runs the corrector's action plus noise and the demo stores the
+    corrector's own action: the recorded states come from the noisy run, so replaying the stored
+    actions from the seed leaves them, while noise-free corrector demos replay exactly."""
+    from structrl.envs import ChunkedEnv, EnvSpec
+
+    def make(noise, name):
+        cfg = DemoConfig(task="PickCube-v1", num_demos=2, source="corrector", action_noise=noise)
+        return load_demos(generate_demos(cfg, tmp_path / name))
+
+    clean, noisy, again = make(0.0, "clean"), make(0.05, "noisy"), make(0.05, "again")
+    for a, b in zip(noisy.trajectories, again.trajectories, strict=True):  # reproducible by seed
+        np.testing.assert_array_equal(a.obs, b.obs)
+        np.testing.assert_array_equal(a.actions, b.actions)
+    with ChunkedEnv(EnvSpec(task="PickCube-v1")) as env:
+
+        def replay(tr, seed):
+            obs = [env.reset(seed)["state"][0]]
+            for act in tr.actions:
+                obs.append(env.step(act[None])[0]["state"][0])
+            return np.stack(obs)
+
+        seeds = [
+            ep["reset_kwargs"]["seed"]
+            for ep in json.loads((tmp_path / "noisy" / "trajectory.json").read_text())["episodes"]
+        ]
+        for tr_clean, tr_noisy, seed in zip(clean.trajectories, noisy.trajectories, seeds, strict=True):
+            assert tr_noisy.success[-1]
+            np.testing.assert_allclose(replay(tr_clean, seed), tr_clean.obs, atol=1e-5)
+            assert not np.allclose(replay(tr_noisy, seed)[1:], tr_noisy.obs[1:], atol=1e-4)
+            assert set(np.unique(tr_noisy.actions[:, 6])) <= {-1.0, 1.0}  # the gripper is never noised
+    with pytest.raises(ValueError, match="source='corrector'"):
+        DemoConfig(task="PickCube-v1", source="planner", action_noise=0.1)
+    with pytest.raises(ValueError, match="action_noise must be >= 0"):
+        DemoConfig(task="PickCube-v1", source="corrector", action_noise=-1.0)

@@ -46,6 +46,10 @@ class DemoConfig:
     # for a start the planner does not know, e.g. PlugCharger's in-hand start); "auto": the
     # corrector for in-hand starts, else the planner
     source: str = "auto"
+    # corrector demos only: std of Gaussian noise added to the executed pos / rot actions while
+    # the corrector's own, noise-free action is what is recorded (DART, Laskey et al. 2017): the
+    # demos then also show how to get back from the states that small errors lead to
+    action_noise: float = 0.0
 
     def __post_init__(self) -> None:
         EnvSpec(task=self.task, control_mode=self.control_mode)  # validates task and mode
@@ -55,6 +59,10 @@ class DemoConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.source not in ("auto", "planner", "corrector"):
             raise ValueError(f"source must be auto, planner or corrector, got {self.source!r}")
+        if not self.action_noise >= 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        if self.action_noise > 0 and self.resolved_source != "corrector":
+            raise ValueError("action_noise needs source='corrector' (the planner's open-loop plan cannot correct)")
         if self.resolved_source == "corrector":
             from structrl.envs.experts import CORRECTORS
 
@@ -214,11 +222,13 @@ class _CorrectorWorker:
         self.env = ChunkedEnv(EnvSpec(task=cfg.task, control_mode=cfg.control_mode, backend="cpu",
                                       max_episode_steps=_RECORD_STEP_CAP))  # fmt: skip
         self.max_steps = EnvSpec(task=cfg.task).horizon
+        self.action_noise = cfg.action_noise
 
     def __call__(self, seed: int) -> Episode | None:
         from structrl.envs.experts import corrector_episode
 
-        ep = corrector_episode(self.env, self.corrector, seed, self.max_steps)
+        rng = np.random.default_rng([seed, 0xDA27])  # the noise of a seed's episode is reproducible
+        ep = corrector_episode(self.env, self.corrector, seed, self.max_steps, action_noise=self.action_noise, rng=rng)
         if not ep["success"][-1]:
             return None
         return Episode(seed=seed, **ep)

@@ -327,14 +327,26 @@ class PlugChargerCorrector:
 CORRECTORS = {PickCubeCorrector.task: PickCubeCorrector, PlugChargerCorrector.task: PlugChargerCorrector}
 
 
-def corrector_episode(env, corrector, seed: int, max_steps: int) -> dict[str, np.ndarray]:
+def corrector_episode(
+    env, corrector, seed: int, max_steps: int, *, action_noise: float = 0.0, rng: np.random.Generator | None = None
+) -> dict[str, np.ndarray]:
     """One episode of `corrector` alone on a ChunkedEnv from `seed`, until success, termination,
-    truncation or `max_steps`: obs [L+1, S], actions [L, D], rewards [L], success [L]."""
+    truncation or `max_steps`: obs [L+1, S], actions [L, D], rewards [L], success [L].
+
+    With `action_noise` > 0 the env executes the corrector's action plus N(0, action_noise^2) on
+    the pos and rot dims (clipped to [-1, 1]); `actions` holds the corrector's noise-free ones.
+    """
+    if action_noise > 0 and rng is None:
+        raise ValueError("action_noise needs an rng")
+    noisy = np.asarray(env.groups.pos + env.groups.rot, np.int64)
     obs = [env.reset(seed)["state"][0]]
     actions, rewards, success = [], [], []
     for _ in range(max_steps):
         action = np.asarray(corrector(env.sim), np.float32)
-        o, r, term, trunc, succ = env.step(action[None])
+        executed = action.copy()
+        if action_noise > 0:
+            executed[noisy] = np.clip(executed[noisy] + rng.normal(0.0, action_noise, len(noisy)), -1.0, 1.0)
+        o, r, term, trunc, succ = env.step(executed[None])
         obs.append(o["state"][0])
         actions.append(action)
         rewards.append(float(r[0]))
