@@ -99,7 +99,11 @@ def test_demos_of_another_config_are_not_replaced(tmp_path, pushcube_demos):
     with pytest.raises(FileExistsError, match=r"num_demos: 3 there, 2 here.*seed: 0 there, 5 here"):
         generate_demos(DemoConfig(task="PushCube-v1", num_demos=2, seed=5), out)
     assert {f.name: f.read_bytes() for f in out.iterdir()} == before
-    # the same config regenerates in place (worker count is not part of what the demos are)
+    # the same config regenerates in place (worker count is not part of what the demos are),
+    # also over a manifest written before a config field existed
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["config"]["action_noise"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
     generate_demos(DemoConfig(task="PushCube-v1", num_demos=3, seed=0, workers=2), out)
     assert len(load_demos(out).trajectories) == 3
 

@@ -18,7 +18,7 @@ import json
 import multiprocessing as mp
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -287,6 +287,8 @@ def _check_replaceable(out_dir: Path, cfg: DemoConfig) -> None:
         old = json.loads(manifest.read_text()).get("config", {})
     except (OSError, ValueError, AttributeError):
         old = {}
+    # a manifest from before a field existed holds that field's default
+    old = {**{f.name: f.default for f in fields(DemoConfig)}, **old}
     new = asdict(cfg)
     differ = sorted(k for k in set(old) | set(new) if k != "workers" and old.get(k) != new.get(k))
     if differ:
