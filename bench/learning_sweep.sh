@@ -15,5 +15,6 @@ for seed in $seeds; do
       --total-env-steps "$steps" --out-dir "$out" --run-id "$m-s$seed" "$@"
   done
 done
-"$py" bench/learning_summary.py "$out"/*
-"$py" -m services.cli plot --runs "$out"/* --out "$out/learning_curves.png"
+# run directories only: a resumed sweep's output folder also holds the last plot
+"$py" bench/learning_summary.py "$out"/*/
+"$py" -m services.cli plot --runs "$out"/*/ --out "$out/learning_curves.png"
