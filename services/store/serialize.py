@@ -30,17 +30,27 @@ FORMAT = 1
 SerializationError = WireError
 
 
-def pack_arrays(arrays: Mapping[str, np.ndarray], meta: dict | None = None) -> bytes:
-    """Encode named numpy arrays (any shape, including 0-d and empty) and a msgpack-able `meta`."""
+def _encode_named(arrays: Mapping[str, np.ndarray]) -> dict[str, dict]:
     encoded: dict[str, dict] = {}
     for name, value in arrays.items():
         if not isinstance(name, str):
             raise SerializationError(f"array names must be str, got {name!r}")
         encoded[name] = encode_array(name, value)
+    return encoded
+
+
+def _message(encoded: dict[str, dict], meta: dict) -> dict:
+    """The format-1 map around encoded arrays (see the module docstring)."""
+    return {"format": FORMAT, "meta": meta, "arrays": encoded}
+
+
+def pack_arrays(arrays: Mapping[str, np.ndarray], meta: dict | None = None) -> bytes:
+    """Encode named numpy arrays (any shape, including 0-d and empty) and a msgpack-able `meta`."""
+    encoded = _encode_named(arrays)
     if meta is not None and not isinstance(meta, dict):
         raise SerializationError(f"meta must be a dict or None, got {type(meta).__name__}")
     try:
-        return msgpack.packb({"format": FORMAT, "meta": meta or {}, "arrays": encoded}, use_bin_type=True)
+        return msgpack.packb(_message(encoded, meta or {}), use_bin_type=True)
     except (TypeError, ValueError, OverflowError) as e:
         raise SerializationError(f"meta cannot be encoded as msgpack: {e}") from None
 
@@ -51,10 +61,7 @@ def pack_rows(arrays: Mapping[str, np.ndarray]) -> list[bytes]:
     write of a 512-transition batch packs 512 records)."""
     columns: list[tuple[str, str, list[int], bytes, int]] = []
     n: int | None = None
-    for name, value in arrays.items():
-        if not isinstance(name, str):
-            raise SerializationError(f"array names must be str, got {name!r}")
-        whole = encode_array(name, value)
+    for name, whole in _encode_named(arrays).items():
         if not whole["shape"]:
             raise SerializationError(f"field {name!r}: a 0-d array has no rows")
         rows = whole["shape"][0]
@@ -64,11 +71,8 @@ def pack_rows(arrays: Mapping[str, np.ndarray]) -> list[bytes]:
         columns.append((name, whole["dtype"], whole["shape"][1:], whole["data"], len(whole["data"]) // max(rows, 1)))
     packer = msgpack.Packer(use_bin_type=True)
     return [
-        packer.pack({
-            "format": FORMAT, "meta": {},
-            "arrays": {name: {"dtype": dtype, "shape": list(shape), "data": data[i * size : (i + 1) * size]}
-                       for name, dtype, shape, data, size in columns},
-        })
+        packer.pack(_message({name: {"dtype": dtype, "shape": list(shape), "data": data[i * size : (i + 1) * size]}
+                              for name, dtype, shape, data, size in columns}, {}))
         for i in range(n or 0)
     ]  # fmt: skip
 
