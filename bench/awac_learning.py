@@ -72,7 +72,8 @@ def run(args) -> Path:
     snaps = run_dir / "snapshots"
     snaps.mkdir(parents=True, exist_ok=True)
     _stack("up", run_dir, "--checkpoint", str(Path(args.checkpoint).resolve()), "--run", "robot",
-           "--method", args.method, "--sigma", str(args.sigma), "--utd", str(args.utd), "--no-prometheus")  # fmt: skip
+           "--method", args.method, "--sigma", str(args.sigma), "--utd", str(args.utd), "--no-prometheus",
+           *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []))  # fmt: skip
     state = json.loads((run_dir / "stack.json").read_text())
     url, redis_url = state["inference_url"], state["redis_url"]
     weights = WeightStore(connect(redis_url), "robot")
@@ -157,6 +158,7 @@ def main() -> None:
     ap.add_argument("--snapshot-every-s", type=float, default=120.0)
     ap.add_argument("--intervention-rate", type=float, default=0.1)
     ap.add_argument("--utd", type=float, default=1.0)
+    ap.add_argument("--actor-lr", type=float, default=None, help="default: the learner's")
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--eval-seed", type=int, default=100_000)
     ap.add_argument("--out", default="runs/awac_learning")

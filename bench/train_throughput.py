@@ -2,9 +2,17 @@
 
 bare:    one process: reset, then agent.act + env.step_chunk in a loop (the same exploration
          scheme and weights the workers use), env steps/s
+bare x2: two such processes at once, their env steps/s summed: what this machine's cores give
+         two independent loops (a VM whose vCPUs lose time to the host when both are busy gives
+         less than 2x), the ceiling for the system's 2-worker figure
 system:  `structrl train` machinery (Ray actors, Redis queue, learner updates, weight
          publishing) with 1 and then 2 rollout workers; env steps/s = env steps consumed by
          the learner / wall time after the first update
+Wall-clock figures on a VM depend on its host: when both vCPUs are busy the host may take a
+share of their time ("steal", from /proc/stat, reported for every window). So every figure also
+comes as CPU time per env step (user + system of every process of the measurement: the bare
+process, or the driver with Ray's processes, the actors and redis-server), which steal does not
+inflate: the system's own cost against the bare loop's.
 Also reports learner updates/s and publish-to-rollout latency (p50/p95: time from a version's
 publication until a worker acts with it, from the Redis weight-store timestamps).
 
@@ -21,7 +29,45 @@ import numpy as np
 import torch
 
 
-def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> float:
+class Window:
+    """CPU seconds of a process tree and the machine's steal share between start() and stop()."""
+
+    def __init__(self, tree: bool) -> None:
+        import psutil
+
+        self.root, self.tree = psutil.Process(), tree
+
+    def _cpu(self) -> float:
+        import psutil
+
+        total = 0.0
+        for p in [self.root, *(self.root.children(recursive=True) if self.tree else [])]:
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system  # children's own times, not the reaped-children fields
+            except psutil.NoSuchProcess:
+                pass
+        return total
+
+    @staticmethod
+    def _stat() -> tuple[int, int]:
+        with open("/proc/stat") as f:
+            ticks = [int(x) for x in f.readline().split()[1:]]
+        return ticks[7], sum(ticks[:8])  # steal, total (user .. steal)
+
+    def start(self) -> Window:
+        self.t0, self.cpu0, self.stat0 = time.perf_counter(), self._cpu(), self._stat()
+        return self
+
+    def stop(self, env_steps: int) -> dict:
+        wall, cpu = time.perf_counter() - self.t0, self._cpu() - self.cpu0
+        steal, total = (b - a for a, b in zip(self.stat0, self._stat(), strict=True))
+        return {"env_steps": env_steps, "seconds": round(wall, 2), "env_steps_per_s": round(env_steps / wall, 1),
+                "cpu_ms_per_env_step": round(1000 * cpu / env_steps, 3),
+                "steal_share": round(steal / max(total, 1), 3)}  # fmt: skip
+
+
+def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> dict:
     from services.rollout.segments import SegmentCollector
     from services.train import TrainConfig, Trainer
     from structrl.agent import Agent
@@ -32,11 +78,35 @@ def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> float:
     agent = Agent.from_checkpoint(checkpoint, tr.exploration).eval()
     col = SegmentCollector(agent, ChunkedEnv(tr.train_env), worker_seed=0)
     col.collect(segment_chunks)  # warm-up
-    done, t0 = 0, time.perf_counter()
+    done, window = 0, Window(tree=False).start()
     while done < env_steps:
         _, _, steps = col.collect(segment_chunks)
         done += steps
-    return done / (time.perf_counter() - t0)
+    return window.stop(done)
+
+
+def _bare_worker(checkpoint: str, env_steps: int, segment_chunks: int, start, results) -> None:
+    start.wait()
+    results.put(bare_loop(checkpoint, env_steps, segment_chunks))
+
+
+def bare_parallel(checkpoint: str, env_steps: int, segment_chunks: int, n: int = 2) -> dict:
+    """n bare loops in n processes started together: summed env steps/s, mean CPU per step."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    start, results = ctx.Barrier(n), ctx.Queue()
+    procs = [ctx.Process(target=_bare_worker, args=(checkpoint, env_steps, segment_chunks, start, results))
+             for _ in range(n)]  # fmt: skip
+    for p in procs:
+        p.start()
+    rates = [results.get() for _ in procs]
+    for p in procs:
+        p.join()
+    steps = sum(r["env_steps"] for r in rates)
+    return {"env_steps_per_s": round(sum(r["env_steps_per_s"] for r in rates), 1),
+            "cpu_ms_per_env_step": round(sum(r["cpu_ms_per_env_step"] * r["env_steps"] for r in rates) / steps, 3),
+            "steal_share": max(r["steal_share"] for r in rates)}  # fmt: skip
 
 
 def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) -> dict:
@@ -50,15 +120,15 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) 
     try:
         trainer.start()
         first = trainer.iterate()  # excludes actor start-up
-        t0 = time.perf_counter()
+        window = Window(tree=True).start()
         stats = [trainer.iterate() for _ in range(iterations)]
-        wall = time.perf_counter() - t0
         steps = stats[-1]["env_steps"] - first["env_steps"]
+        measured = window.stop(steps)
+        wall = measured["seconds"]
         import ray
 
         state = ray.get(trainer.run.learner.state.remote())
-        return {"workers": workers, "env_steps": steps, "seconds": round(wall, 2),
-                "env_steps_per_s": round(steps / wall, 1), "updates_per_s": round(iterations / wall, 3),
+        return {"workers": workers, **measured, "updates_per_s": round(iterations / wall, 3),
                 "update_seconds_mean": round(float(np.mean([s["update_seconds"] for s in stats])), 3),
                 "staleness_mean": round(float(np.mean([s["staleness"] for s in stats])), 3),
                 "publish_to_rollout_p50_s": state["weight_latency_p50"],
@@ -75,11 +145,19 @@ def main() -> None:
     ap.add_argument("--segment-chunks", type=int, default=16)
     args = ap.parse_args()
     bare = bare_loop(args.checkpoint, 3000, args.segment_chunks)
-    out = {"bare_env_steps_per_s": round(bare, 1)}
+    bare2 = bare_parallel(args.checkpoint, 3000, args.segment_chunks)
+    out = {"bare": bare, "bare_x2": bare2,
+           "machine_scaling_2_over_1": round(bare2["env_steps_per_s"] / bare["env_steps_per_s"], 3)}  # fmt: skip
     for w in (1, 2):
         out[f"system_{w}"] = system(args.checkpoint, w, args.iterations, args.segment_chunks)
-    out["overhead_1_worker"] = round(1 - out["system_1"]["env_steps_per_s"] / bare, 3)
-    out["scaling_2_over_1"] = round(out["system_2"]["env_steps_per_s"] / out["system_1"]["env_steps_per_s"], 3)
+    rate = lambda k: out[k]["env_steps_per_s"]  # noqa: E731
+    cpu = lambda k: out[k]["cpu_ms_per_env_step"]  # noqa: E731
+    out["overhead_1_worker"] = round(1 - rate("system_1") / rate("bare"), 3)
+    out["scaling_2_over_1"] = round(rate("system_2") / rate("system_1"), 3)
+    out["system_2_over_bare_x2"] = round(rate("system_2") / rate("bare_x2"), 3)
+    # CPU per env step: what the system costs beyond the bare loop, whatever the host took
+    out["cpu_overhead_1_worker"] = round(cpu("system_1") / cpu("bare") - 1, 3)
+    out["cpu_overhead_2_workers"] = round(cpu("system_2") / cpu("bare_x2") - 1, 3)
     print(json.dumps(out, indent=2))
 
 

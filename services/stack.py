@@ -46,6 +46,8 @@ class StackCmd:
     batch_size: int = 256
     publish_every: int = 25
     checkpoint_every: int = 500
+    actor_lr: float | None = None  # None: the learner's default (`structrl awac --help`)
+    critic_lr: float | None = None
     inference_port: int = 0  # 0: a free port
     prometheus: bool = True
     scrape_interval_s: float = 2.0
@@ -193,6 +195,9 @@ def up(cmd: StackCmd) -> dict:
             "--critic-warmup", str(cmd.critic_warmup), "--batch-size", str(cmd.batch_size),
             "--publish-every", str(cmd.publish_every), "--checkpoint-every", str(cmd.checkpoint_every),
         ]  # fmt: skip
+        for flag, value in (("--actor-lr", cmd.actor_lr), ("--critic-lr", cmd.critic_lr)):
+            if value is not None:
+                learner_args += [flag, str(value)]
         _spawn("learner", learner_args, root, state)
         save()
         inference_args = [*exe, "serve", "--run", cmd.run, "--port", str(inf_port), "--redis-url", redis_url,

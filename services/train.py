@@ -108,6 +108,9 @@ class Evaluator:
         self.weights = WeightStore(connect(redis_url), run_id)
         self.env = env
 
+    def ping(self) -> dict:
+        return {"evaluator": True}
+
     def evaluate(self, version: int, seeds: list[int]) -> dict:
         from structrl.evaluation import evaluate
 
@@ -210,12 +213,14 @@ class Trainer:
             worker_cls.remote(worker_cfg, redis_url=redis_url, run_id=self.run_id, index=i, seed=cfg.seed * 1000 + i)
             for i in range(cfg.workers)
         ]
-        self._wait_ready(workers)  # constructed: envs made, metrics served
-        refs = [w.run.remote() for w in workers]
         evaluator = ray.remote(Evaluator).options(num_cpus=0.25).remote(
             cfg.checkpoint, self.exploration, self.env, redis_url=redis_url, run_id=self.run_id,
             threads=cfg.torch_threads,
         )  # fmt: skip
+        # constructed (envs made, metrics served, the evaluator's imports done) before any
+        # collection starts, so no actor's start-up runs inside the first update's window
+        self._wait_ready([*workers, evaluator])
+        refs = [w.run.remote() for w in workers]
         self.run = Run(cfg, self.run_id, self.run_dir, redis_url, learner, workers, refs, evaluator, self.env)
         self._write_targets()
         return self.run
