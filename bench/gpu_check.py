@@ -6,7 +6,9 @@
    a partial reset of one sub-env reproducing the state its seed gives.
 2. The vectorised SegmentCollector: one segment per sub-env from one batched policy forward.
 3. A PPO update on the CUDA learner (updates/s) from those segments.
-Then, separately: `structrl train --sim-backend gpu --envs-per-worker N --workers 1 ...`.
+Then, separately: `structrl train --sim-backend gpu --envs-per-worker N --workers 1 ...`, and
+`python bench/serve_latency.py --device cuda` (issue 5's 32-client p99 target, which a CPU
+cannot meet: there a batch of 32 costs ~4x one row).
 Prints one JSON line per check.
 """
 

@@ -51,7 +51,7 @@ def _pct(xs, q) -> float:
     return float(np.percentile(np.asarray(xs) * 1e3, q))
 
 
-def model_forward_ms(checkpoint: str, n: int, threads: int, requests: int = 1) -> float:
+def model_forward_ms(checkpoint: str, n: int, threads: int, requests: int = 1, device: str = "cpu") -> float:
     """p50 of the engine's forward for `requests` one-row requests batched together, in-process."""
     import torch
 
@@ -60,7 +60,7 @@ def model_forward_ms(checkpoint: str, n: int, threads: int, requests: int = 1) -
     from structrl.agent import Agent
 
     torch.set_num_threads(threads)
-    engine = PolicyEngine(Agent.from_checkpoint(checkpoint), version=0)
+    engine = PolicyEngine(Agent.from_checkpoint(checkpoint), version=0, device=device)
     req = ActRequest(state=np.zeros((1, engine.spec.obs_dim), np.float32), rgb=None, explore=True, seed=None,
                      batched=False)  # fmt: skip
     batch = [req] * requests
@@ -184,9 +184,14 @@ def main() -> None:
     ap.add_argument("--max-wait-ms", type=float, default=0.0)
     ap.add_argument("--threads", type=int, default=1, help="the server's torch threads")
     ap.add_argument("--gil-switch-ms", type=float, default=0.5, help="the server's GIL switch interval")
+    ap.add_argument("--device", default="auto", help="server and in-process model: auto (cuda if present), cpu, cuda")
     ap.add_argument("--no-pin", action="store_true", help="let server and clients share every core")
     ap.add_argument("--out")
     args = ap.parse_args()
+    if args.device == "auto":
+        import torch
+
+        args.device = "cuda" if torch.cuda.is_available() else "cpu"
     # Clients stand in for robots on other machines: by default the server gets core 0 and the
     # clients (every measurement's) the other cores, so a client never takes the server's CPU.
     cores = sorted(os.sched_getaffinity(0))
@@ -204,7 +209,7 @@ def main() -> None:
             [sys.executable, "-m", "services.cli", "serve", "--checkpoint", ckpt, "--port", str(port),
              "--redis-url", redis_url, "--replay", "bench", "--max-wait-ms", str(args.max_wait_ms),
              "--torch-threads", str(args.threads), "--gil-switch-ms", str(args.gil_switch_ms),
-             "--log-level", "warning"],
+             "--device", args.device, "--log-level", "warning"],
             env={k: v for k, v in os.environ.items() if k != "STRUCTRL_API_TOKEN"},
             preexec_fn=lambda: os.sched_setaffinity(0, server_cpus),
         )  # fmt: skip
@@ -214,12 +219,12 @@ def main() -> None:
             PolicyClient(url).wait_ready(120)
             info = PolicyClient(url).policy()
             result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
-                            "gil_switch_ms": args.gil_switch_ms, "server_cpus": sorted(server_cpus),
-                            "client_cpus": sorted(client_cpus)}  # fmt: skip
-            result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads)
+                            "gil_switch_ms": args.gil_switch_ms, "device": args.device,
+                            "server_cpus": sorted(server_cpus), "client_cpus": sorted(client_cpus)}  # fmt: skip
+            result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads, device=args.device)
             # the floor under the 32-client latency: one forward of a full batch, with no server
             result[f"model_forward_batch{args.clients}_p50_ms"] = model_forward_ms(
-                ckpt, max(20, args.requests // 8), args.threads, requests=args.clients
+                ckpt, max(20, args.requests // 8), args.threads, requests=args.clients, device=args.device
             )
             for wire in ("json", "msgpack"):
                 result[f"batch1_{wire}"] = serial(url, info["obs_dim"], args.requests, wire)
