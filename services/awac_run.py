@@ -42,6 +42,7 @@ class AWACCmd:
     critic_warmup: int = 200
     publish_every: int = 25
     checkpoint_every: int = 500
+    keep_versions: int | None = 20  # weight versions kept in Redis; None: every one
     actor_lr: float = 3e-5
     critic_lr: float = 3e-4
     gamma: float = 0.99
@@ -82,7 +83,8 @@ def run_awac(cmd: AWACCmd) -> dict:
     cfg = AWACLearnerConfig(
         checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), exploration=ExplorationSpec(cmd.method, cmd.sigma),
         awac=AWACConfig(gamma=cmd.gamma), batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup,
-        publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, actor_lr=cmd.actor_lr,
+        publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
+        actor_lr=cmd.actor_lr,
         critic_lr=cmd.critic_lr, device=cmd.device, torch_threads=cmd.torch_threads, seed=cmd.seed,
     )  # fmt: skip
     service = AWACService(

@@ -59,6 +59,7 @@ class TrainConfig:
     reward_mode: str | None = None  # None: the task preset's
     ppo: PPOConfig = field(default_factory=PPOConfig)
     max_staleness: int = 1
+    keep_versions: int | None = 50  # weight versions kept in Redis (and every queued evaluation's)
     seed: int = 0
     run_id: str | None = None  # default: <method>-<task>-s<seed>
     out_dir: str = "runs/train"
@@ -71,6 +72,8 @@ class TrainConfig:
         method(self.method, self.sigma)  # validates the method name
         if self.workers < 1 or self.segments_per_update < 1 or self.total_env_steps < 1:
             raise ValueError("workers, segments_per_update and total_env_steps must be >= 1")
+        if self.keep_versions is not None and self.keep_versions < 1:
+            raise ValueError(f"keep_versions must be >= 1 or None, got {self.keep_versions}")
         if self.sim_backend not in ("auto", "cpu", "gpu"):
             raise ValueError(f"sim_backend must be auto, cpu or gpu, got {self.sim_backend!r}")
         if self.envs_per_worker < 1:
@@ -114,7 +117,10 @@ class Evaluator:
     def evaluate(self, version: int, seeds: list[int]) -> dict:
         from structrl.evaluation import evaluate
 
-        v, tensors, _ = self.weights.load(version)
+        try:
+            v, tensors, _ = self.weights.load(version)
+        finally:
+            self.weights.unpin(version)  # pinned by the trainer when it queued this evaluation
         self.agent.load_tensors(tensors)
         report = evaluate(lambda obs, gen: self.agent.act(obs, generator=gen, explore=False)[0], self.env, seeds)
         return {"version": v, "success_at_end": report.success_at_end, "success_once": report.success_once,
@@ -193,7 +199,7 @@ class Trainer:
         learner_cfg = LearnerConfig(
             checkpoint=cfg.checkpoint, run_dir=str(self.run_dir), exploration=self.exploration, ppo=cfg.ppo,
             segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
-            torch_threads=cfg.torch_threads, seed=cfg.seed,
+            keep_versions=cfg.keep_versions, torch_threads=cfg.torch_threads, seed=cfg.seed,
         )  # fmt: skip
         learner = (
             ray.remote(LearnerService)
@@ -300,7 +306,8 @@ class Trainer:
         if state["resumed_from"]:
             self.log(f"resumed from {state['resumed_from']} at iteration {state['iteration']}, "
                      f"{state['env_steps']} env steps, version {state['version']}")  # fmt: skip
-        pending = [(state["env_steps"], run.evaluator.evaluate.remote(state["version"], seeds))]
+        pending: list = []
+        self._queue_eval(pending, state["env_steps"], state["version"], seeds)
         last_eval = float("nan")
         t_start, steps_start = time.perf_counter(), state["env_steps"]
         stats = {"env_steps": state["env_steps"], "iteration": state["iteration"], "version": state["version"]}
@@ -318,7 +325,7 @@ class Trainer:
                             tb.add_scalar(f"train/{k}", v, stats["env_steps"])
                 it = stats["iteration"]
                 if it % cfg.eval_every == 0:
-                    pending.append((stats["env_steps"], run.evaluator.evaluate.remote(stats["version"], seeds)))
+                    self._queue_eval(pending, stats["env_steps"], stats["version"], seeds)
                 if it % cfg.checkpoint_every == 0:
                     ray.get(run.learner.save.remote())
                 last_eval = self._drain(pending, evals, tb, block=False, last=last_eval)
@@ -328,7 +335,7 @@ class Trainer:
                     f"| eval {last_eval:.2f} | {rate:5.0f} steps/s | v{stats['version']} "
                     f"| kl {stats.get('approx_kl', 0):.3f} | sigma {stats.get('sigma_mean', 0):.3f}"
                 )
-            pending.append((stats["env_steps"], run.evaluator.evaluate.remote(stats["version"], seeds)))
+            self._queue_eval(pending, stats["env_steps"], stats["version"], seeds)
             path = ray.get(run.learner.save.remote())
             last_eval = self._drain(pending, evals, tb, block=True, last=last_eval)
             summary = {"run_id": self.run_id, "task": self.task, "method": cfg.method, "seed": cfg.seed,
@@ -347,6 +354,12 @@ class Trainer:
             evals.close()
             if tb is not None:
                 tb.close()
+
+    def _queue_eval(self, pending: list, env_steps: int, version: int, seeds: list[int]) -> None:
+        """Queue an evaluation of `version`; the version is pinned in the weight store until the
+        evaluator has loaded it, so the learner's pruning cannot delete it while it waits."""
+        WeightStore(connect(self.run.redis_url), self.run_id).pin(version)
+        pending.append((env_steps, self.run.evaluator.evaluate.remote(version, seeds)))
 
     def _drain(self, pending, evals, tb, *, block: bool, last: float) -> float:
         import ray

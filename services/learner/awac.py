@@ -63,6 +63,7 @@ class AWACLearnerConfig:
     critic_warmup: int = 200  # critic updates before the first actor update
     publish_every: int = 25  # actor updates between published versions
     checkpoint_every: int = 500  # critic updates between checkpoints
+    keep_versions: int | None = 20  # versions kept in the weight store; None: every one
     min_transitions: int = 32  # transitions (online + demo) before the first update
     actor_lr: float = 3e-5
     critic_lr: float = 3e-4
@@ -75,6 +76,8 @@ class AWACLearnerConfig:
     def __post_init__(self) -> None:
         if self.batch_size < 1 or self.utd <= 0 or self.publish_every < 1 or self.checkpoint_every < 1:
             raise ValueError("batch_size, publish_every, checkpoint_every must be >= 1 and utd > 0")
+        if self.keep_versions is not None and self.keep_versions < 1:
+            raise ValueError(f"keep_versions must be >= 1 or None, got {self.keep_versions}")
         if self.critic_warmup < 0 or self.min_transitions < 1:
             raise ValueError("critic_warmup must be >= 0 and min_transitions >= 1")
 
@@ -240,6 +243,8 @@ class AWACService:
     def publish(self) -> int:
         agent = self.learner.agent
         self.version = self.weights.publish(agent.tensors(), config=agent.config_dict(), version=self.version + 1)
+        if self.cfg.keep_versions is not None:
+            self.weights.prune(self.cfg.keep_versions)
         return self.version
 
     def due_updates(self) -> int:

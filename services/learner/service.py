@@ -31,6 +31,9 @@ class LearnerConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig)
     segments_per_update: int = 4
     max_staleness: int = 1
+    # versions kept in the weight store (older ones are deleted after each publish, except pinned
+    # ones: queued evaluations); None keeps every version (3.4 MB each for the default model)
+    keep_versions: int | None = 50
     device: str = "auto"
     torch_threads: int = 1
     seed: int = 0
@@ -82,6 +85,8 @@ class LearnerService:
         self.version = self.weights.publish(
             {k: v for k, v in self.agent.tensors().items()}, config=self.agent.config_dict(), version=self.version + 1
         )
+        if self.cfg.keep_versions is not None:
+            self.weights.prune(self.cfg.keep_versions)
         return self.version
 
     def step(self, *, timeout: float = 600.0) -> dict:

@@ -5,6 +5,7 @@ Layout for run R (all under `structrl:run:R:weights:`):
   version:<v>           hash: version, blob_id, sha256, n_chunks, size, chunk_bytes, config (JSON), created
   versions              sorted set of committed versions
   latest                the newest committed version
+  pinned                set of versions `prune` keeps whatever their age (queued evaluations)
   published             pub/sub channel; the message is the version number
 
 A publish first uploads the chunks under a fresh blob id with a TTL, then one Lua script checks
@@ -98,6 +99,9 @@ class WeightStore:
     def _version_key(self, version: int) -> str:
         return run_key(self.run_id, "weights", "version", version)
 
+    def _pinned_key(self) -> str:
+        return run_key(self.run_id, "weights", "pinned")
+
     def _chunk_key(self, blob_id: str, index: int) -> str:
         return run_key(self.run_id, "weights", "blob", blob_id, index)
 
@@ -165,17 +169,30 @@ class WeightStore:
         with contextlib.suppress(redis.RedisError):  # best effort: the upload TTL removes them anyway
             self._client.delete(*chunk_keys)
 
+    def pin(self, version: int) -> None:
+        """Keep `version` through `prune` until `unpin` (a queued evaluation of it, say)."""
+        self._client.sadd(self._pinned_key(), int(version))
+
+    def unpin(self, version: int) -> None:
+        self._client.srem(self._pinned_key(), int(version))
+
+    def pinned(self) -> set[int]:
+        return {int(v) for v in self._client.smembers(self._pinned_key())}
+
     def prune(self, keep: int) -> list[int]:
-        """Delete all but the `keep` newest versions (never `latest`); return the deleted versions.
+        """Delete all but the `keep` newest versions (never `latest` nor a pinned one); return the
+        deleted versions.
 
         A reader loading a pruned version at that moment gets WeightStoreError (missing chunk);
-        `load()` without a version retries on the new latest.
+        `load()` without a version retries on the new latest. Pin a version before a reader of
+        it is queued behind newer publishes.
         """
         if keep < 1:
             raise ValueError(f"keep must be >= 1 (the latest version is always kept), got {keep}")
         latest = self.latest_version()
         versions = [int(v) for v in self._client.zrange(self._versions_key(), 0, -1)]
-        doomed = [v for v in versions[:-keep] if v != latest]
+        pinned = self.pinned()
+        doomed = [v for v in versions[:-keep] if v != latest and v not in pinned]
         for v in doomed:
             raw = self._client.hmget(self._version_key(v), ["blob_id", "n_chunks"])
             pipe = self._client.pipeline(transaction=True)

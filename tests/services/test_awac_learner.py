@@ -88,7 +88,7 @@ def test_the_service_follows_the_utd_ratio_publishes_and_resumes_after_a_restart
     rng = np.random.default_rng(2)
     online = ReplayBuffer(redis_client, "r-online", capacity=1000)
     demo = ReplayBuffer(redis_client, "r-demo", capacity=1000)
-    cfg = _cfg(tmp_path, checkpoint, utd=0.5)
+    cfg = _cfg(tmp_path, checkpoint, utd=0.5, keep_versions=2)
     service = AWACService(cfg, client=redis_client, run_id="r", replay="r", capacity=1000)
     assert service.version == 1 and service.due_updates() == 0  # nothing to learn from yet
     rows = _transitions(rng, 40)
@@ -99,6 +99,7 @@ def test_the_service_follows_the_utd_ratio_publishes_and_resumes_after_a_restart
     assert service.learner.critic_updates == 20 and service.learner.actor_updates == 15  # warm-up of 5
     assert service.version == 1 + 3  # publish_every 5 actor updates
     assert WeightStore(redis_client, "r").latest_version() == 4
+    assert WeightStore(redis_client, "r").versions() == [3, 4]  # keep_versions=2: older ones deleted
     # a new process: resumes from the checkpoint at update 20, continues the versions
     again = AWACService(cfg, client=redis_client, run_id="r", replay="r", capacity=1000)
     assert again.resumed_from is not None and again.learner.critic_updates == 20

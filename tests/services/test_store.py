@@ -385,6 +385,18 @@ def test_prune_keeps_latest(redis_client):
     assert store.prune(keep=1) == []
 
 
+def test_prune_spares_pinned_versions_until_unpinned(redis_client):
+    store = WeightStore(redis_client, "run1", chunk_bytes=2000)
+    for seed in range(1, 5):
+        store.publish(_weights(seed), config={"seed": seed})
+    store.pin(2)
+    assert store.pinned() == {2}
+    assert store.prune(keep=1) == [1, 3] and store.versions() == [2, 4]
+    _assert_same(store.load(2)[1], _weights(2))  # a queued reader of version 2 still finds it whole
+    store.unpin(2)
+    assert store.pinned() == set() and store.prune(keep=1) == [2] and store.versions() == [4]
+
+
 # -- rollout queue ----------------------------------------------------------------------------
 
 

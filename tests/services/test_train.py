@@ -36,7 +36,9 @@ def _cfg(ckpt, out, redis_url, **kw):
 
 
 def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, redis_url, ray_local):
-    cfg = _cfg(sft_checkpoint, tmp_path, redis_url, run_id="few")
+    # keep_versions=1: every publish deletes the version before, so the evaluations of versions 0
+    # and 2 (queued while the learner publishes on) only succeed because the trainer pins them
+    cfg = _cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", keep_versions=1)
     summary = train(cfg, log=lambda *_: None)
     run_dir = tmp_path / "few"
     assert summary["iterations"] == 3 and summary["version"] == 3
@@ -51,7 +53,8 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert {t["labels"]["component"] for t in targets} == {"learner", "worker-0", "worker-1"}
 
     store = WeightStore(connect(redis_url), "few")
-    _, v0, _ = store.load(0)
+    assert store.versions() == [3] and store.pinned() == set()  # pruned; every pin released
+    v0 = Agent.from_checkpoint(sft_checkpoint).tensors()  # version 0: the SFT weights
     _, v3, _ = store.load(3)
     moved = [k for k in v0 if k.startswith("model.") and not torch.equal(v0[k], v3[k])]
     assert moved, "PPO updates changed no decoder weight"
