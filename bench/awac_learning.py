@@ -10,7 +10,7 @@ does not take CPU from the run it measures.
 
     python bench/awac_learning.py --checkpoint runs/sft10/PickCube-v1-c10/checkpoints/latest \
         --method structrl --seed 0 --minutes 12 --out runs/awac_learning
-    python bench/awac_learning.py --summarize runs/awac_learning
+    python bench/awac_learning.py --summarize runs/awac_learning [--plot curves.png]
 
 Prints one JSON line per snapshot and writes <out>/<method>-s<seed>/curve.json.
 """
@@ -148,6 +148,30 @@ def summarize(out: Path) -> None:
         }))  # fmt: skip
 
 
+def plot(out: Path, png: Path) -> None:
+    """Success at end against wall-clock minutes, one line per run (colour: method)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    colours = {"structrl": "tab:blue", "gaussian": "tab:orange"}
+    for d in sorted(p for p in out.iterdir() if (p / "curve.json").exists()):
+        data = json.loads((d / "curve.json").read_text())
+        ev = [p for p in data["curve"] if "success_at_end" in p]
+        if ev:
+            method, seed = data["config"]["method"], data["config"]["seed"]
+            ax.plot([p["wall_s"] / 60 for p in ev], [p["success_at_end"] for p in ev], marker="o",
+                    color=colours.get(method), linestyle=("-", "--", ":")[seed % 3],
+                    label=f"{method} s{seed}")  # fmt: skip
+    ax.set(xlabel="wall-clock minutes", ylabel="success at end (deterministic, T = 1)", ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint")
@@ -164,9 +188,12 @@ def main() -> None:
     ap.add_argument("--out", default="runs/awac_learning")
     ap.add_argument("--evaluate-only", action="store_true", help="evaluate the snapshots of an existing run")
     ap.add_argument("--summarize", metavar="OUT", help="print one summary line per run under OUT")
+    ap.add_argument("--plot", metavar="PNG", help="with --summarize: the runs' curves in one PNG")
     args = ap.parse_args()
     if args.summarize:
         summarize(Path(args.summarize))
+        if args.plot:
+            plot(Path(args.summarize), Path(args.plot))
         return
     if not args.checkpoint:
         ap.error("--checkpoint is required")
