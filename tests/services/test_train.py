@@ -53,7 +53,9 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert {t["labels"]["component"] for t in targets} == {"learner", "worker-0", "worker-1"}
 
     store = WeightStore(connect(redis_url), "few")
-    assert store.versions() == [3] and store.pinned() == set()  # pruned; every pin released
+    # 0 and 1 pruned; 2 may remain (pinned by its queued evaluation when 3 was published, so the
+    # next publish deletes it); every pin released
+    assert store.versions()[-1] == 3 and set(store.versions()) <= {2, 3} and store.pinned() == set()
     v0 = Agent.from_checkpoint(sft_checkpoint).tensors()  # version 0: the SFT weights
     _, v3, _ = store.load(3)
     moved = [k for k in v0 if k.startswith("model.") and not torch.equal(v0[k], v3[k])]
