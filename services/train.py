@@ -147,6 +147,7 @@ class Trainer:
         self.segment_chunks = cfg.segment_chunks or preset.segment_chunks
         self.exploration = method(cfg.method, cfg.sigma)
         self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
+        self._weights: WeightStore | None = None  # for pinning queued evaluations (made on first use)
         self.run_dir = Path(cfg.out_dir) / self.run_id
         self.stack = ExitStack()
         self.run: Run | None = None
@@ -358,7 +359,9 @@ class Trainer:
     def _queue_eval(self, pending: list, env_steps: int, version: int, seeds: list[int]) -> None:
         """Queue an evaluation of `version`; the version is pinned in the weight store until the
         evaluator has loaded it, so the learner's pruning cannot delete it while it waits."""
-        WeightStore(connect(self.run.redis_url), self.run_id).pin(version)
+        if self._weights is None:
+            self._weights = WeightStore(connect(self.run.redis_url), self.run_id)
+        self._weights.pin(version)
         pending.append((env_steps, self.run.evaluator.evaluate.remote(version, seeds)))
 
     def _drain(self, pending, evals, tb, *, block: bool, last: float) -> float:

@@ -242,9 +242,8 @@ class AWACService:
 
     def publish(self) -> int:
         agent = self.learner.agent
-        self.version = self.weights.publish(agent.tensors(), config=agent.config_dict(), version=self.version + 1)
-        if self.cfg.keep_versions is not None:
-            self.weights.prune(self.cfg.keep_versions)
+        self.version = self.weights.publish(agent.tensors(), config=agent.config_dict(), version=self.version + 1,
+                                            keep=self.cfg.keep_versions)  # fmt: skip
         return self.version
 
     def due_updates(self) -> int:

@@ -83,10 +83,11 @@ class LearnerService:
 
     def publish(self) -> int:
         self.version = self.weights.publish(
-            {k: v for k, v in self.agent.tensors().items()}, config=self.agent.config_dict(), version=self.version + 1
+            {k: v for k, v in self.agent.tensors().items()},
+            config=self.agent.config_dict(),
+            version=self.version + 1,
+            keep=self.cfg.keep_versions,
         )
-        if self.cfg.keep_versions is not None:
-            self.weights.prune(self.cfg.keep_versions)
         return self.version
 
     def step(self, *, timeout: float = 600.0) -> dict:

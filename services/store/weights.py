@@ -110,11 +110,14 @@ class WeightStore:
         self._client.set(chunk_key, data, ex=self.upload_ttl_s)
 
     # -- writing ----------------------------------------------------------------------------
-    def publish(self, tensors: dict[str, torch.Tensor], *, config: dict, version: int | None = None) -> int:
+    def publish(
+        self, tensors: dict[str, torch.Tensor], *, config: dict, version: int | None = None, keep: int | None = None
+    ) -> int:
         """Store `tensors` with `config` as a new version and move `latest` to it; return the version.
 
         version: None takes latest + 1 (1 for the first); an explicit version must be newer than
         `latest`, else WeightStoreError (also when a concurrent publisher got there first).
+        keep: then `prune(keep)` (None keeps every version).
         """
         try:
             config_json = json.dumps(config, sort_keys=True)
@@ -156,6 +159,8 @@ class WeightStore:
             keys=[self._latest_key(), self._versions_key(), self._version_key(version), *chunk_keys], args=args
         )
         if status == 1:
+            if keep is not None:
+                self.prune(keep)
             return version
         self._discard(chunk_keys)
         if status == 0:
