@@ -12,7 +12,8 @@ Wall-clock figures on a VM depend on its host: when both vCPUs are busy the host
 share of their time ("steal", from /proc/stat, reported for every window). So every figure also
 comes as CPU time per env step (user + system of every process of the measurement: the bare
 process, or the driver with Ray's processes, the actors and redis-server), which steal does not
-inflate: the system's own cost against the bare loop's.
+inflate: the system's own cost against the bare loop's. The system's CPU time is also split by
+role (rollout workers, learner, evaluator, redis, driver, Ray's own processes).
 Also reports learner updates/s and publish-to-rollout latency (p50/p95: time from a version's
 publication until a worker acts with it, from the Redis weight-store timestamps).
 
@@ -37,16 +38,18 @@ class Window:
 
         self.root, self.tree = psutil.Process(), tree
 
-    def _cpu(self) -> float:
+    def _cpu(self) -> dict[str, float]:
+        """CPU seconds (user + system) so far, summed by role (see `_role`)."""
         import psutil
 
-        total = 0.0
+        total: dict[str, float] = {}
         for p in [self.root, *(self.root.children(recursive=True) if self.tree else [])]:
             try:
-                t = p.cpu_times()
-                total += t.user + t.system  # children's own times, not the reaped-children fields
+                t = p.cpu_times()  # the process's own times, not the reaped-children fields
+                role = "driver" if p.pid == self.root.pid else _role(" ".join(p.cmdline()))
             except psutil.NoSuchProcess:
-                pass
+                continue
+            total[role] = total.get(role, 0.0) + t.user + t.system
         return total
 
     @staticmethod
@@ -60,11 +63,25 @@ class Window:
         return self
 
     def stop(self, env_steps: int) -> dict:
-        wall, cpu = time.perf_counter() - self.t0, self._cpu() - self.cpu0
+        wall, cpu1 = time.perf_counter() - self.t0, self._cpu()
+        by_role = {r: cpu1[r] - self.cpu0.get(r, 0.0) for r in cpu1}
         steal, total = (b - a for a, b in zip(self.stat0, self._stat(), strict=True))
-        return {"env_steps": env_steps, "seconds": round(wall, 2), "env_steps_per_s": round(env_steps / wall, 1),
-                "cpu_ms_per_env_step": round(1000 * cpu / env_steps, 3),
-                "steal_share": round(steal / max(total, 1), 3)}  # fmt: skip
+        out = {"env_steps": env_steps, "seconds": round(wall, 2), "env_steps_per_s": round(env_steps / wall, 1),
+               "cpu_ms_per_env_step": round(1000 * sum(by_role.values()) / env_steps, 3),
+               "steal_share": round(steal / max(total, 1), 3)}  # fmt: skip
+        if self.tree:  # where the CPU went, ms per env step
+            out["cpu_ms_per_env_step_by_role"] = {r: round(1000 * c / env_steps, 3) for r, c in sorted(by_role.items())}
+        return out
+
+
+def _role(cmdline: str) -> str:
+    """A process's part in a system measurement, from its command line (Ray names its actor
+    processes ray::<Class>)."""
+    for role, mark in (("workers", "ray::RolloutWorker"), ("learner", "ray::LearnerService"),
+                       ("evaluator", "ray::Evaluator"), ("redis", "redis-server")):  # fmt: skip
+        if mark in cmdline:
+            return role
+    return "ray_other"  # gcs_server, raylet, Ray's agents and idle workers
 
 
 def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> dict:
@@ -158,6 +175,10 @@ def main() -> None:
     # CPU per env step: what the system costs beyond the bare loop, whatever the host took
     out["cpu_overhead_1_worker"] = round(cpu("system_1") / cpu("bare") - 1, 3)
     out["cpu_overhead_2_workers"] = round(cpu("system_2") / cpu("bare_x2") - 1, 3)
+    # the rollout workers' own CPU per env step against the bare loop's (the same collector)
+    for w in (1, 2):
+        own = out[f"system_{w}"]["cpu_ms_per_env_step_by_role"].get("workers", float("nan"))
+        out[f"worker_cpu_overhead_{w}"] = round(own / cpu("bare") - 1, 3)
     print(json.dumps(out, indent=2))
 
 

@@ -22,6 +22,7 @@ import redis
 from services.metrics import AWAC_GAUGES, AWACMetrics, serve
 from services.store import connect
 from services.store.keys import check_name, run_key
+from services.store.retry import Backoff
 from structrl.checkpoint import is_checkpoint
 
 log = logging.getLogger("structrl.awac")
@@ -109,7 +110,7 @@ def run_awac(cmd: AWACCmd) -> dict:
              service.resumed_from, service.version, port)  # fmt: skip
     t0 = time.monotonic()
     done = 0
-    backoff = 0.1
+    backoff = Backoff()
     while not stop["flag"] and (cmd.max_updates is None or done < cmd.max_updates):
         if cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s:
             break
@@ -120,11 +121,10 @@ def run_awac(cmd: AWACCmd) -> dict:
                 continue
             u0 = time.perf_counter()
             stats = service.step()
-            backoff = 0.1
+            backoff.reset()
         except (redis.RedisError, OSError) as e:  # Redis away: keep the weights, wait, try again
-            log.warning("replay store unreachable (%s); retrying in %.1f s", e, backoff)
-            time.sleep(backoff)
-            backoff = min(2 * backoff, 5.0)
+            log.warning("replay store unreachable (%s); retrying in %.1f s", e, backoff.delay_s)
+            backoff.sleep()
             continue
         metrics.update_seconds.observe(time.perf_counter() - u0)
         metrics.critic_updates.inc()

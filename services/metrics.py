@@ -24,6 +24,7 @@ class RolloutMetrics:
     policy_version: Gauge
     steps_per_second: Gauge
     segment_seconds: Histogram
+    redis_retries: Counter
 
     @classmethod
     def create(cls, worker: str) -> RolloutMetrics:
@@ -47,6 +48,12 @@ class RolloutMetrics:
             ).labels(**labels),
             segment_seconds=Histogram(
                 "structrl_rollout_segment_seconds", "Time to collect a segment", ["worker"], registry=r
+            ).labels(**labels),
+            redis_retries=Counter(
+                "structrl_rollout_redis_retries",
+                "Redis operations retried while Redis was unreachable",
+                ["worker"],
+                registry=r,
             ).labels(**labels),
         )
 
@@ -82,6 +89,7 @@ class LearnerMetrics:
     env_steps: Counter
     success_rate: Gauge
     eval_success: Gauge
+    redis_retries: Counter
     stats: dict[str, Gauge]
 
     @classmethod
@@ -101,6 +109,9 @@ class LearnerMetrics:
             ),
             eval_success=Gauge(
                 "structrl_eval_success_rate", "Success at end on the fixed evaluation seeds", registry=r
+            ),
+            redis_retries=Counter(
+                "structrl_learner_redis_retries", "Redis operations retried while Redis was unreachable", registry=r
             ),
             stats={k: Gauge(f"structrl_learner_{k}", f"PPO diagnostic {k}", registry=r) for k in LEARNER_GAUGES},
         )

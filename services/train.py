@@ -28,6 +28,7 @@ from services.presets import TASKS, method
 from services.rollout.worker import RolloutWorker, WorkerConfig
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
+from services.store.retry import UNREACHABLE, RedisRetry, require_redis
 from structrl.checkpoint import load_checkpoint
 from structrl.envs.maniskill import EnvSpec
 
@@ -109,6 +110,7 @@ class Evaluator:
         torch.set_num_threads(threads)
         self.agent = Agent.from_checkpoint(checkpoint, exploration).eval()
         self.weights = WeightStore(connect(redis_url), run_id)
+        self.redis = RedisRetry("evaluator")
         self.env = env
 
     def ping(self) -> dict:
@@ -118,9 +120,9 @@ class Evaluator:
         from structrl.evaluation import evaluate
 
         try:
-            v, tensors, _ = self.weights.load(version)
+            v, tensors, _ = self.redis(lambda: self.weights.load(version))
         finally:
-            self.weights.unpin(version)  # pinned by the trainer when it queued this evaluation
+            self.redis(lambda: self.weights.unpin(version))  # pinned by the trainer when it queued this evaluation
         self.agent.load_tensors(tensors)
         report = evaluate(lambda obs, gen: self.agent.act(obs, generator=gen, explore=False)[0], self.env, seeds)
         return {"version": v, "success_at_end": report.success_at_end, "success_once": report.success_once,
@@ -148,6 +150,8 @@ class Trainer:
         self.exploration = method(cfg.method, cfg.sigma)
         self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
         self._weights: WeightStore | None = None  # for pinning queued evaluations (made on first use)
+        self._evaluated: set[int] = set()  # versions queued for evaluation by this run
+        self.redis = RedisRetry("trainer")  # a Redis outage pauses the run (see services.store.retry)
         self.run_dir = Path(cfg.out_dir) / self.run_id
         self.stack = ExitStack()
         self.run: Run | None = None
@@ -157,6 +161,7 @@ class Trainer:
     def _redis(self) -> str:
         url = self.cfg.redis_url or os.environ.get("REDIS_URL")
         if url:
+            require_redis(url, source="--redis-url" if self.cfg.redis_url else "REDIS_URL")
             return url
         # durable across restarts of this command, so a resumed run keeps its weight versions
         return self.stack.enter_context(local_redis_server(data_dir=self.run_dir / "redis", persistent=True))
@@ -235,7 +240,8 @@ class Trainer:
     def _write_targets(self) -> None:
         """Prometheus file_sd targets for the learner and every rollout actor."""
         client = connect(self.run.redis_url)
-        targets = {k.decode(): v.decode() for k, v in client.hgetall(run_key(self.run_id, "metrics_targets")).items()}
+        raw = self.redis(lambda: client.hgetall(run_key(self.run_id, "metrics_targets")))
+        targets = {k.decode(): v.decode() for k, v in raw.items()}
         sd = [{"targets": [addr], "labels": {"job": "structrl", "component": name, "run": self.run_id}}
               for name, addr in sorted(targets.items())]  # fmt: skip
         (self.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
@@ -343,12 +349,14 @@ class Trainer:
                        "env_steps": stats["env_steps"], "iterations": stats["iteration"],
                        "version": stats["version"], "final_eval_success": last_eval, "checkpoint": path,
                        "worker_restarts": run.restarts, "run_dir": str(self.run_dir)}  # fmt: skip
-            RunRegistry(connect(run.redis_url)).update_summary(self.run_id, summary)
-            RunRegistry(connect(run.redis_url)).set_status(self.run_id, "finished")
+            registry = RunRegistry(connect(run.redis_url))
+            self.redis(lambda: registry.update_summary(self.run_id, summary))
+            self.redis(lambda: registry.set_status(self.run_id, "finished"))
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
             return summary
         except BaseException:
-            RunRegistry(connect(run.redis_url)).set_status(self.run_id, "failed")
+            with contextlib.suppress(*UNREACHABLE):  # the error that ended the run is the one to see
+                RunRegistry(connect(run.redis_url)).set_status(self.run_id, "failed")
             raise
         finally:
             history.close()
@@ -357,11 +365,15 @@ class Trainer:
                 tb.close()
 
     def _queue_eval(self, pending: list, env_steps: int, version: int, seeds: list[int]) -> None:
-        """Queue an evaluation of `version`; the version is pinned in the weight store until the
-        evaluator has loaded it, so the learner's pruning cannot delete it while it waits."""
+        """Queue an evaluation of `version` unless it has one (the last iteration's periodic one,
+        say); the version is pinned in the weight store until the evaluator has loaded it, so the
+        learner's pruning cannot delete it while it waits."""
+        if version in self._evaluated:
+            return
+        self._evaluated.add(version)
         if self._weights is None:
             self._weights = WeightStore(connect(self.run.redis_url), self.run_id)
-        self._weights.pin(version)
+        self.redis(lambda: self._weights.pin(version))
         pending.append((env_steps, self.run.evaluator.evaluate.remote(version, seeds)))
 
     def _drain(self, pending, evals, tb, *, block: bool, last: float) -> float:

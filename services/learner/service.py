@@ -3,13 +3,15 @@
 `LearnerService` is a plain class; `services.train` runs it as a Ray actor (on a GPU when one
 is present). On start it resumes from the newest checkpoint in its run directory, and continues
 numbering versions after the newest one in the weight store, so a restarted learner neither
-repeats nor reuses a version.
+repeats nor reuses a version. While Redis is unreachable it waits (`RedisRetry`): no update is
+made until Redis is back, and a publish whose reply was lost is recognised, not repeated.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +19,9 @@ import torch
 
 from services.learner.ppo import PPOConfig, PPOLearner
 from services.metrics import LearnerMetrics, serve
-from services.store import RolloutQueue, WeightStore, connect
+from services.store import RolloutQueue, WeightStore, WeightStoreError, connect
 from services.store.keys import run_key
+from services.store.retry import RedisRetry
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import checkpoint_name, find_latest, load_checkpoint, load_train_state, mark_latest
 
@@ -55,6 +58,8 @@ class LearnerService:
         resume = find_latest(cfg.checkpoint_dir)
         agent = Agent.from_checkpoint(resume or cfg.checkpoint, cfg.exploration)
         self.learner = PPOLearner(agent, cfg.ppo, device=device, seed=cfg.seed)
+        self.metrics = LearnerMetrics.create()
+        self.redis = RedisRetry("learner", on_retry=self.metrics.redis_retries.inc)
         self.env_steps = 0
         self.iteration = 0
         self.weight_latencies: list[float] = []
@@ -65,40 +70,53 @@ class LearnerService:
             extra = load_checkpoint(resume).extra
             self.env_steps = int(extra.get("env_steps", 0))
             self.iteration = int(extra.get("iteration", 0))
-        latest = self.weights.latest_version()
+        latest = self.redis(self.weights.latest_version)
         self.version = -1 if latest is None else latest
         self.resumed_from = str(resume) if resume else None
         if latest is None or resume is not None:
             self.publish()  # workers act with exactly the learner's weights from the start
-        self.metrics = LearnerMetrics.create()
         self.metrics_port = (
             serve(self.metrics.registry, port=cfg.metrics_port) if cfg.metrics_port is not None else None
         )
         if self.metrics_port is not None:
-            self.client.hset(run_key(run_id, "metrics_targets"), "learner", f"127.0.0.1:{self.metrics_port}")
+            target = f"127.0.0.1:{self.metrics_port}"
+            self.redis(lambda: self.client.hset(run_key(run_id, "metrics_targets"), "learner", target))
 
     @property
     def agent(self) -> Agent:
         return self.learner.agent
 
     def publish(self) -> int:
-        self.version = self.weights.publish(
-            {k: v for k, v in self.agent.tensors().items()},
-            config=self.agent.config_dict(),
-            version=self.version + 1,
-            keep=self.cfg.keep_versions,
-        )
+        version, attempts = self.version + 1, 0
+
+        def attempt() -> int:
+            nonlocal attempts
+            attempts += 1
+            try:
+                return self.weights.publish(self.agent.tensors(), config=self.agent.config_dict(), version=version,
+                                            keep=self.cfg.keep_versions)  # fmt: skip
+            except WeightStoreError:
+                # a retry after a connection error finding `version` committed: the first
+                # attempt's commit went through and only its reply was lost (the learner is the
+                # run's one publisher)
+                if attempts > 1 and self.weights.latest_version() == version:
+                    return version
+                raise
+
+        self.version = self.redis(attempt)
         return self.version
 
     def step(self, *, timeout: float = 600.0) -> dict:
         """Gather `segments_per_update` fresh segments, update, publish; returns statistics."""
         segments, versions = [], []
-        deadline = time.monotonic() + timeout
+        start, outages = time.monotonic(), self.redis.waited_s
         while len(segments) < self.cfg.segments_per_update:
-            if time.monotonic() > deadline:
+            # time spent waiting out a Redis outage does not count as waiting for rollouts
+            if time.monotonic() - start - (self.redis.waited_s - outages) > timeout:
                 raise TimeoutError(f"no rollouts for {timeout:.0f} s (have {len(segments)} segments)")
             need = self.cfg.segments_per_update - len(segments)
-            for b in self.queue.pop(current_version=self.version, max_items=need, timeout=1.0):
+            pop = partial(self.queue.pop, current_version=self.version, max_items=need, timeout=1.0)
+            for b in self.redis(pop):
                 segments.append(b.arrays)
                 versions.append(b.version)
         t0 = time.perf_counter()
@@ -116,7 +134,7 @@ class LearnerService:
             update_seconds=dt, staleness=float(np.mean([self.version - 1 - v for v in versions])),
             episodes=len(succ), success_rate=float(succ.mean()) if len(succ) else float("nan"),
             episode_return=float(returns.mean()) if len(returns) else float("nan"),
-            queue_depth=self.queue.depth(), stale_dropped=self.queue.dropped_stale(),
+            queue_depth=self.redis(self.queue.depth), stale_dropped=self.redis(self.queue.dropped_stale),
         )  # fmt: skip
         self._record(stats, steps, dt)
         return stats

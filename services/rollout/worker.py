@@ -3,7 +3,8 @@
 `RolloutWorker` is a plain class; `services.train` runs it as a Ray actor (restarted by Ray when
 it dies). Each worker owns its env (one ManiSkill CPU process per worker, or a GPU-vectorised
 env), pulls weights whenever a newer version is published, and pushes segments tagged with the
-version that produced them.
+version that produced them. While Redis is unreachable it waits (`RedisRetry`) with the segment
+in hand and goes on when Redis is back.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from services.metrics import RolloutMetrics, serve
 from services.rollout.segments import SegmentCollector
 from services.store import RolloutQueue, RunRegistry, WeightStore, connect
 from services.store.keys import run_key
+from services.store.retry import RedisRetry
 from structrl.agent import Agent, ExplorationSpec
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 
@@ -43,28 +45,30 @@ class RolloutWorker:
         self.weights = WeightStore(self.client, run_id)
         self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
         self.registry = RunRegistry(self.client)
+        self.metrics = RolloutMetrics.create(self.name)
+        self.redis = RedisRetry(self.name, on_retry=self.metrics.redis_retries.inc)
         self.agent = Agent.from_checkpoint(cfg.checkpoint, cfg.exploration).eval()
         self.version = -1
         self._latencies: list[float] = []
         self.sync_weights()
         # a restarted worker gets a fresh seed stream: replaying the dead one's episodes would
         # duplicate data, so the restart count enters the seed
-        restarts = self.client.incr(run_key(run_id, "worker", index, "starts")) - 1
+        restarts = self.redis(lambda: self.client.incr(run_key(run_id, "worker", index, "starts"))) - 1
         self.collector = SegmentCollector(self.agent, ChunkedEnv(cfg.env), worker_seed=seed + 1000 * int(restarts))
-        self.metrics = RolloutMetrics.create(self.name)
         self.metrics_port = None
         if cfg.metrics_port is not None:
             self.metrics_port = serve(self.metrics.registry, port=cfg.metrics_port)
-            self.client.hset(run_key(run_id, "metrics_targets"), self.name, f"127.0.0.1:{self.metrics_port}")
+            target = f"127.0.0.1:{self.metrics_port}"
+            self.redis(lambda: self.client.hset(run_key(run_id, "metrics_targets"), self.name, target))
 
     def sync_weights(self) -> bool:
-        latest = self.weights.latest_version()
+        latest = self.redis(self.weights.latest_version)
         if latest is None or latest <= self.version:
             return False
-        version, tensors, _ = self.weights.load(latest)
+        version, tensors, _ = self.redis(self.weights.load)  # the newest (retried if pruned under us)
         self.agent.load_tensors(tensors)
         if self.version >= 0:  # publish-to-rollout latency (publisher's and worker's wall clocks)
-            self._latencies.append(time.time() - self.weights.info(version).created)
+            self._latencies.append(time.time() - self.redis(lambda: self.weights.info(version)).created)
         self.version = version
         return True
 
@@ -82,7 +86,7 @@ class RolloutWorker:
             seg["ep_success"] = np.asarray(stats.successes, bool)
             seg["ep_length"] = np.asarray(stats.lengths, np.int64)
             seg["weight_latency"] = np.asarray(self._latencies if i == 0 else [], np.float64)
-            self.queue.push(seg, version=self.version, worker_id=self.name)
+            self.redis(lambda seg=seg: self.queue.push(seg, version=self.version, worker_id=self.name))
             steps += env_steps
             episodes += len(stats.returns)
             m.successes.inc(sum(stats.successes))
@@ -100,7 +104,7 @@ class RolloutWorker:
         """Collect until the run is no longer 'running' (or max_segments); returns segments pushed."""
         pushed = 0
         while max_segments is None or pushed < max_segments:
-            status = self.registry.get(self.run_id).get("status")
+            status = self.redis(lambda: self.registry.get(self.run_id)).get("status")
             if status not in ("created", "running"):
                 break
             self.collect_one()

@@ -11,6 +11,7 @@ from urllib.parse import urlparse
 import msgpack
 import numpy as np
 import pytest
+import redis
 import torch
 
 from services.store import (
@@ -31,6 +32,7 @@ from services.store import (
     unpack_tensors,
 )
 from services.store.local_redis import free_port
+from services.store.retry import Backoff, RedisRetry, RedisUnreachableError, require_redis
 from structrl.wire import DTYPES
 
 # -- serialisation ----------------------------------------------------------------------------
@@ -181,6 +183,51 @@ def test_local_redis_server_explicit_port_and_missing_binary(monkeypatch):
     monkeypatch.setenv("PATH", "/nonexistent")
     with pytest.raises(RedisServerError, match="not installed"), local_redis_server():
         pass
+
+
+def test_backoff_doubles_up_to_its_cap_and_resets():
+    b = Backoff(first_s=0.001, max_s=0.004)
+    assert [b.sleep() for _ in range(4)] == [0.001, 0.002, 0.004, 0.004]  # min(first * 2^k, max)
+    b.reset()
+    assert b.delay_s == 0.001
+    with pytest.raises(ValueError, match="first_s"):
+        Backoff(first_s=1.0, max_s=0.5)
+
+
+def test_redis_retry_waits_out_an_outage_and_raises_command_errors_at_once(tmp_path):
+    port = free_port()
+    with local_redis_server(port=port, data_dir=tmp_path, persistent=True) as url:
+        client = connect(url)
+        client.set("k", b"before")
+    # Redis is down now; it comes back on the same port, with its data, 1 s later
+    back, done = threading.Event(), threading.Event()
+
+    def restart():
+        time.sleep(1.0)
+        with local_redis_server(port=port, data_dir=tmp_path, persistent=True):
+            back.set()
+            done.wait(30.0)
+
+    server = threading.Thread(target=restart, daemon=True)
+    server.start()
+    counted = []
+    retry = RedisRetry("test", on_retry=lambda: counted.append(1), backoff=Backoff(first_s=0.05, max_s=0.2))
+    assert retry(lambda: client.get("k")) == b"before"
+    assert back.is_set() and retry.retries == len(counted) > 0 and retry.waited_s >= 0.5
+    with pytest.raises(redis.ResponseError):  # Redis answered: a rejected command is not retried
+        retry(lambda: client.execute_command("NO-SUCH-COMMAND"))
+    assert retry.retries == len(counted)
+    client.close()
+    done.set()
+    server.join(timeout=30.0)
+
+
+def test_require_redis_names_the_url_and_where_it_came_from():
+    url = f"redis://127.0.0.1:{free_port()}/0"
+    with pytest.raises(RedisUnreachableError, match=rf"cannot reach Redis at {url} \(REDIS_URL\)"):
+        require_redis(url, source="REDIS_URL", timeout_s=1.0)
+    with local_redis_server() as up:
+        require_redis(up, source="REDIS_URL")
 
 
 def test_local_redis_server_persistence(tmp_path):

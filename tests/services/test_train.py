@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
+import threading
 
 import numpy as np
 import pytest
@@ -11,7 +15,8 @@ import torch
 from services.learner.ppo import PPOConfig
 from services.learner.service import LearnerConfig, LearnerService
 from services.rollout.segments import SegmentCollector
-from services.store import RolloutQueue, WeightStore, connect
+from services.store import RolloutQueue, WeightStore, connect, local_redis_server
+from services.store.local_redis import free_port
 from services.train import TrainConfig, Trainer, train
 from structrl.agent import Agent, ExplorationSpec
 from structrl.envs import ChunkedEnv, EnvSpec
@@ -67,9 +72,13 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert curves["structrl"]["seeds"] == 1 and (tmp_path / "curve.png").stat().st_size > 5000
 
     # resume: the learner continues from its checkpoint and the version in Redis
-    resumed = train(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", max_iterations=5), log=lambda *_: None)
+    resumed = train(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", max_iterations=6), log=lambda *_: None)
     history = [json.loads(x) for x in (run_dir / "history.jsonl").read_text().splitlines()]
-    assert [h["iteration"] for h in history] == [1, 2, 3, 4, 5]
+    assert [h["iteration"] for h in history] == [1, 2, 3, 4, 5, 6]
+    # the resumed learner republishes its checkpoint as version 4 (evaluated at the start), then
+    # iterations 4-6 publish 5-7; the last iteration's evaluation (7) is not queued twice
+    evals = [json.loads(x) for x in (run_dir / "evals.jsonl").read_text().splitlines()]
+    assert [e["version"] for e in evals] == [0, 2, 3, 4, 5, 7]
     assert resumed["version"] > summary["version"]
     assert resumed["env_steps"] == sum(h["batch_env_steps"] for h in history)
 
@@ -103,6 +112,48 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         assert ray.get(trainer.run.workers[0].ping.remote())["version"] >= restarted_at
     finally:
         trainer.close()
+
+
+def test_a_redis_outage_pauses_the_run_and_it_goes_on_when_redis_is_back(tmp_path, sft_checkpoint, ray_local):
+    port, data = free_port(), tmp_path / "redis"
+    server = local_redis_server(port=port, data_dir=data, persistent=True)
+    url = server.__enter__()
+    trainer = Trainer(_cfg(sft_checkpoint, tmp_path, url, run_id="outage"), log=lambda *_: None)
+    try:
+        trainer.start()
+        before = trainer.iterate()
+        server.__exit__(None, None, None)  # Redis shuts down (flushing its append-only file)
+        result: dict = {}
+        update = threading.Thread(target=lambda: result.update(trainer.iterate()), daemon=True)
+        update.start()
+        update.join(timeout=5.0)
+        assert update.is_alive() and not result  # paused: no update without Redis, and no error
+        server = local_redis_server(port=port, data_dir=data, persistent=True)
+        server.__enter__()
+        update.join(timeout=120.0)
+        assert result["version"] == before["version"] + 1
+        after = trainer.iterate()
+        assert after["version"] == before["version"] + 2 and trainer.run.restarts == 0  # no actor died
+        assert WeightStore(connect(url), "outage").latest_version() == after["version"]
+        scraped = _scrape_all(tmp_path / "outage" / "prometheus_targets.json")
+        assert scraped["learner"]["structrl_learner_redis_retries_total"] > 0
+        assert sum(scraped[w]["structrl_rollout_redis_retries_total"] for w in ("worker-0", "worker-1")) > 0
+    finally:
+        trainer.close()
+        server.__exit__(None, None, None)
+
+
+@pytest.mark.parametrize("via_env", [False, True])
+def test_an_unreachable_redis_at_start_is_an_error_naming_it(tmp_path, sft_checkpoint, via_env):
+    url = f"redis://127.0.0.1:{free_port()}/0"
+    args = [sys.executable, "-m", "services.cli", "train", "--checkpoint", sft_checkpoint, "--out-dir", str(tmp_path)]
+    env = {**os.environ, "REDIS_URL": url} if via_env else {k: v for k, v in os.environ.items() if k != "REDIS_URL"}
+    cmd = args if via_env else [*args, "--redis-url", url]
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    source = "REDIS_URL" if via_env else "--redis-url"
+    assert f"structrl train: error: cannot reach Redis at {url} ({source})" in r.stderr
+    assert "Traceback" not in r.stderr
 
 
 def _scrape_all(targets_file) -> dict[str, dict[str, float]]:
