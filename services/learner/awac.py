@@ -109,8 +109,8 @@ class AWACLearner:
                                   hidden=cfg.critic_hidden).to(self.device)  # fmt: skip
         self.target = make_target(self.critic)
         actor_params = list(agent.model.parameters()) + list(agent.scheme.parameters())
-        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
+        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, fused=True)  # as in PPOLearner
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.critic_updates = 0
         self.actor_updates = 0

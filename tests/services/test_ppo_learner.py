@@ -36,7 +36,8 @@ def segments(sft_checkpoint):
 
 def _learner(ckpt, **kw) -> PPOLearner:
     torch.manual_seed(0)
-    return PPOLearner(Agent.from_checkpoint(ckpt, ExplorationSpec()), PPOConfig(epochs=1, minibatch=64, **kw), seed=0)
+    cfg = PPOConfig(**{"epochs": 1, "minibatch": 64, **kw})
+    return PPOLearner(Agent.from_checkpoint(ckpt, ExplorationSpec()), cfg, seed=0)
 
 
 def _scaled(segments, k):
@@ -88,3 +89,20 @@ def test_the_critic_regresses_returns_in_units_of_their_running_moments(sft_chec
     assert float(values.std()) > 0.1 * ret_std  # V tracks the returns' spread, not a constant near 0
     state = learner.train_state()[1]["returns"]
     assert state["count"] == learner.returns.count
+
+
+def test_a_learner_restored_from_its_train_state_takes_the_same_next_step(sft_checkpoint, segments):
+    """Optimizer moments, step counts (the fused Adam keeps them as tensors), the minibatch
+    generator and the return moments all round-trip through train_state: the restored learner's
+    next update equals the original's to the bit."""
+    kw = dict(critic_warmup_updates=0, epochs=2, minibatch=8)
+    a = _learner(sft_checkpoint, **kw)
+    a.update(segments)
+    tensors, scalars = a.train_state()
+    b = _learner(sft_checkpoint, **kw)
+    b.agent.load_tensors(a.agent.tensors())
+    b.load_train_state({k: v.clone() for k, v in tensors.items()}, scalars)
+    a.update(segments)
+    b.update(segments)
+    for (name, pa), pb in zip(a.agent.named_parameters(), b.agent.parameters(), strict=True):
+        assert torch.equal(pa, pb), name
