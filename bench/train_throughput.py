@@ -1,7 +1,8 @@
 """Whole-system rollout throughput against the bare ManiSkill loop with the same policy.
 
 bare:    one process: reset, then agent.act + env.step_chunk in a loop (the same exploration
-         scheme and weights the workers use), env steps/s
+         scheme and weights the workers use), env steps/s; measured first and again last
+         ("bare_after"), so drift of the host's speed during the run shows
 bare x2: two such processes at once, their env steps/s summed: what this machine's cores give
          two independent loops (a VM whose vCPUs lose time to the host when both are busy gives
          less than 2x), the ceiling for the system's 2-worker figure
@@ -167,9 +168,12 @@ def main() -> None:
            "machine_scaling_2_over_1": round(bare2["env_steps_per_s"] / bare["env_steps_per_s"], 3)}  # fmt: skip
     for w in (1, 2):
         out[f"system_{w}"] = system(args.checkpoint, w, args.iterations, args.segment_chunks)
+    # the bare loop again: a host whose speed drifts during the run shows as a gap between the two
+    out["bare_after"] = bare_loop(args.checkpoint, 3000, args.segment_chunks)
     rate = lambda k: out[k]["env_steps_per_s"]  # noqa: E731
     cpu = lambda k: out[k]["cpu_ms_per_env_step"]  # noqa: E731
     out["overhead_1_worker"] = round(1 - rate("system_1") / rate("bare"), 3)
+    out["overhead_1_worker_vs_bare_after"] = round(1 - rate("system_1") / rate("bare_after"), 3)
     out["scaling_2_over_1"] = round(rate("system_2") / rate("system_1"), 3)
     out["system_2_over_bare_x2"] = round(rate("system_2") / rate("bare_x2"), 3)
     # CPU per env step: what the system costs beyond the bare loop, whatever the host took
