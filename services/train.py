@@ -349,10 +349,10 @@ class Trainer:
                        "env_steps": stats["env_steps"], "iterations": stats["iteration"],
                        "version": stats["version"], "final_eval_success": last_eval, "checkpoint": path,
                        "worker_restarts": run.restarts, "run_dir": str(self.run_dir)}  # fmt: skip
+            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))  # before Redis can stall
             registry = RunRegistry(connect(run.redis_url))
             self.redis(lambda: registry.update_summary(self.run_id, summary))
             self.redis(lambda: registry.set_status(self.run_id, "finished"))
-            (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
             return summary
         except BaseException:
             with contextlib.suppress(*UNREACHABLE):  # the error that ended the run is the one to see
@@ -406,14 +406,13 @@ class Trainer:
         import ray
 
         if self.run is not None:
-            try:
-                RunRegistry(connect(self.run.redis_url)).set_status(self.run_id, "finished")
-                for w in self.run.workers:
-                    ray.kill(w, no_restart=True)
-                ray.kill(self.run.learner, no_restart=True)
-                ray.kill(self.run.evaluator, no_restart=True)
-            except Exception:  # the cluster may already be gone
-                pass
+            with contextlib.suppress(*UNREACHABLE):  # Redis may be gone; the actors go regardless
+                registry = RunRegistry(connect(self.run.redis_url))
+                if registry.get(self.run_id).get("status") == "running":  # a failed run stays failed
+                    registry.set_status(self.run_id, "finished")
+            for actor in [*self.run.workers, self.run.learner, self.run.evaluator]:
+                with contextlib.suppress(Exception):  # the cluster may already be gone
+                    ray.kill(actor, no_restart=True)
         if self._started_ray:
             ray.shutdown()
         self.stack.close()

@@ -126,6 +126,16 @@ def optimizer_state_from_files(tensors: dict[str, torch.Tensor], scalars: dict) 
     return {"state": {int(k): v for k, v in state.items()}, "param_groups": scalars["param_groups"]}
 
 
+def load_optimizer_state(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+    """Restore `optimizer` from `optimizer_state_to_files` output. Its implementation flags
+    (fused, foreach) stay the running optimizer's: they are the code's choice, not the run's, and
+    a checkpoint saved by an unfused optimizer would otherwise switch the fused one off."""
+    state = optimizer_state_from_files(tensors, scalars)
+    state["param_groups"] = [{**saved, **{k: own[k] for k in ("fused", "foreach") if k in own}}
+                             for saved, own in zip(state["param_groups"], optimizer.param_groups, strict=True)]  # fmt: skip
+    optimizer.load_state_dict(state)
+
+
 def save_checkpoint(
     path: str | Path,
     *,

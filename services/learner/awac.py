@@ -42,7 +42,7 @@ from structrl.checkpoint import (
     load_checkpoint,
     load_train_state,
     mark_latest,
-    optimizer_state_from_files,
+    load_optimizer_state,
     optimizer_state_to_files,
 )
 from structrl.exploration import Sampled
@@ -206,8 +206,8 @@ class AWACLearner:
 
         self.critic.load_state_dict(part("critic/"))
         self.target.load_state_dict(part("target/"))
-        self.actor_opt.load_state_dict(optimizer_state_from_files(part("actor_opt/"), scalars["actor_opt"]))
-        self.critic_opt.load_state_dict(optimizer_state_from_files(part("critic_opt/"), scalars["critic_opt"]))
+        load_optimizer_state(self.actor_opt, part("actor_opt/"), scalars["actor_opt"])
+        load_optimizer_state(self.critic_opt, part("critic_opt/"), scalars["critic_opt"])
         self.generator.set_state(tensors["rng/generator"])
         self.critic_updates = int(scalars["critic_updates"])
         self.actor_updates = int(scalars["actor_updates"])

@@ -182,13 +182,15 @@ class PPOLearner:
         tensors, scalars = optimizer_state_to_files(self.optimizer)
         tensors = {f"opt/{k}": v for k, v in tensors.items()}
         tensors["rng/generator"] = self.generator.get_state()
+        # copies: the live optimiser state must not be shared with whoever loads this snapshot
+        tensors = {k: v.detach().clone() for k, v in tensors.items()}
         return tensors, {"optimizer": scalars, "updates": self.updates, "returns": self.returns.state()}
 
     def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
-        from structrl.checkpoint import optimizer_state_from_files
+        from structrl.checkpoint import load_optimizer_state
 
         opt = {k.removeprefix("opt/"): v for k, v in tensors.items() if k.startswith("opt/")}
-        self.optimizer.load_state_dict(optimizer_state_from_files(opt, scalars["optimizer"]))
+        load_optimizer_state(self.optimizer, opt, scalars["optimizer"])
         self.generator.set_state(tensors["rng/generator"])
         self.updates = int(scalars.get("updates", 0))
         self.returns = RunningMoments(**scalars.get("returns", {}))

@@ -4,7 +4,7 @@
 is present). On start it resumes from the newest checkpoint in its run directory, and continues
 numbering versions after the newest one in the weight store, so a restarted learner neither
 repeats nor reuses a version. While Redis is unreachable it waits (`RedisRetry`): no update is
-made until Redis is back, and a publish whose reply was lost is recognised, not repeated.
+made until Redis is back, and a publish whose reply was lost is recognised on its retry.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 
 from services.learner.ppo import PPOConfig, PPOLearner
 from services.metrics import LearnerMetrics, serve
-from services.store import RolloutQueue, WeightStore, WeightStoreError, connect
+from services.store import RolloutQueue, WeightStore, connect
 from services.store.keys import run_key
 from services.store.retry import RedisRetry
 from structrl.agent import Agent, ExplorationSpec
@@ -87,23 +87,11 @@ class LearnerService:
         return self.learner.agent
 
     def publish(self) -> int:
-        version, attempts = self.version + 1, 0
-
-        def attempt() -> int:
-            nonlocal attempts
-            attempts += 1
-            try:
-                return self.weights.publish(self.agent.tensors(), config=self.agent.config_dict(), version=version,
-                                            keep=self.cfg.keep_versions)  # fmt: skip
-            except WeightStoreError:
-                # a retry after a connection error finding `version` committed: the first
-                # attempt's commit went through and only its reply was lost (the learner is the
-                # run's one publisher)
-                if attempts > 1 and self.weights.latest_version() == version:
-                    return version
-                raise
-
-        self.version = self.redis(attempt)
+        # idempotent: a retry after a lost reply finds its own commit (the learner is the run's
+        # one publisher, and nothing changes the weights between attempts)
+        publish = partial(self.weights.publish, self.agent.tensors(), config=self.agent.config_dict(),
+                          version=self.version + 1, keep=self.cfg.keep_versions, idempotent=True)  # fmt: skip
+        self.version = self.redis(publish)
         return self.version
 
     def step(self, *, timeout: float = 600.0) -> dict:

@@ -7,7 +7,8 @@ tries the same operation again until Redis answers. The run pauses (no segment i
 update is made) and goes on where it was when Redis is back.
 
 Only connection-level errors are retried. A command Redis rejects (wrong type, a script error)
-is a bug and raises at once.
+is a bug, and a refused login (a rotated password, a revoked ACL) needs a person: both raise at
+once.
 """
 
 from __future__ import annotations
@@ -16,13 +17,17 @@ import logging
 import time
 from collections.abc import Callable
 from typing import TypeVar
+from urllib.parse import urlsplit, urlunsplit
 
 import redis
+import redis.exceptions
 
 T = TypeVar("T")
 
-# OSError: a socket error redis-py did not wrap (a reset connection during a read)
-UNREACHABLE = (redis.ConnectionError, redis.TimeoutError, OSError)
+# what "Redis is unreachable" looks like through redis-py (it wraps socket errors in these)
+UNREACHABLE = (redis.ConnectionError, redis.TimeoutError)
+# ConnectionError subclasses that a retry cannot cure (a rotated password, a revoked ACL)
+_REFUSED = (redis.exceptions.AuthenticationError, redis.exceptions.AuthorizationError)
 
 
 class Backoff:
@@ -48,8 +53,8 @@ class Backoff:
 class RedisRetry:
     """Call `op()` until it gets through Redis: `retry(lambda: queue.push(...))`.
 
-    `waited_s` totals the time spent waiting for Redis (a caller with its own deadline, the
-    learner waiting for rollouts, leaves that time out); `on_retry` is called once per failed
+    `waited_s` totals the time from an operation's first failure to its success (a caller
+    with its own deadline, the learner waiting for rollouts, leaves that time out); `on_retry` is called once per failed
     attempt (a metrics counter).
     """
 
@@ -70,15 +75,24 @@ class RedisRetry:
 
     def __call__(self, op: Callable[[], T]) -> T:
         self.backoff.reset()
+        first_failure = None
         while True:
             try:
-                return op()
+                result = op()
+            except _REFUSED:
+                raise
             except UNREACHABLE as e:
+                if first_failure is None:
+                    first_failure = time.monotonic()
                 self.retries += 1
                 if self.on_retry is not None:
                     self.on_retry()
                 self.log.warning("%s: Redis unreachable (%s); retrying in %.1f s", self.what, e, self.backoff.delay_s)
-                self.waited_s += self.backoff.sleep()
+                self.backoff.sleep()
+                continue
+            if first_failure is not None:  # the failed attempts' own time (connect timeouts) included
+                self.waited_s += time.monotonic() - first_failure
+            return result
 
 
 class RedisUnreachableError(ValueError):
@@ -92,9 +106,18 @@ def require_redis(url: str, *, source: str, timeout_s: float = 5.0) -> None:
     try:
         client.ping()
     except (redis.RedisError, OSError) as e:
-        raise RedisUnreachableError(f"cannot reach Redis at {url} ({source}): {e}") from None
+        raise RedisUnreachableError(f"cannot reach Redis at {redact(url)} ({source}): {e}") from None
     finally:
         client.close()
 
 
-__all__ = ["UNREACHABLE", "Backoff", "RedisRetry", "RedisUnreachableError", "require_redis"]
+def redact(url: str) -> str:
+    """`url` with its password replaced by ***, for messages and logs."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.replace(f":{parts.password}@", ":***@", 1)
+    return urlunsplit(parts._replace(netloc=netloc))
+
+
+__all__ = ["UNREACHABLE", "Backoff", "RedisRetry", "RedisUnreachableError", "redact", "require_redis"]

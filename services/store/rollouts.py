@@ -6,11 +6,15 @@ policy older than `current_version - max_staleness` is dropped on pop and counte
 losses never see data from a policy too far from the one being updated.
 
 Delivery is at most once: batches popped by a learner that then crashes are lost, which is
-acceptable for on-policy data (it would be stale after the restart anyway).
+acceptable for on-policy data (it would be stale after the restart anyway). Redis going away in
+the middle of a pop keeps what was already taken (the counters are then best effort); a push
+that a worker retries after a lost reply (services/store/retry.py) can arrive twice, which only
+happens when the connection drops between Redis executing the RPUSH and its answer.
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass, field
 
@@ -18,6 +22,7 @@ import numpy as np
 import redis
 
 from services.store.keys import check_name, run_key
+from services.store.retry import UNREACHABLE
 from services.store.serialize import SerializationError, pack_arrays, unpack_arrays
 
 # Reserved meta keys written by push(); the rest of the meta map is the caller's.
@@ -82,7 +87,8 @@ class RolloutQueue:
             fresh = [b for b in batches if b.version >= oldest_ok]
             n_stale = len(batches) - len(fresh)
             if n_stale:
-                self._client.incrby(self._stale, n_stale)
+                with contextlib.suppress(*UNREACHABLE):  # the fresh batches matter more than the count
+                    self._client.incrby(self._stale, n_stale)
             # After dropping only stale items, look again even past the deadline: fresh batches
             # may wait behind them, and the queue drains, so this ends.
             if fresh or (not raw and time.monotonic() >= deadline):
@@ -96,7 +102,10 @@ class RolloutQueue:
         first = self._client.blpop([self._queue], timeout=max(remaining, 0.01))
         if first is None:
             return []
-        rest = self._client.lpop(self._queue, max_items - 1) if max_items > 1 else None
+        rest = None
+        if max_items > 1:
+            with contextlib.suppress(*UNREACHABLE):  # the first batch is taken: return it regardless
+                rest = self._client.lpop(self._queue, max_items - 1)
         return [first[1], *(rest or [])]
 
     def _decode(self, raw: list[bytes]) -> list[RolloutBatch]:
@@ -114,7 +123,8 @@ class RolloutQueue:
                 continue
             out.append(RolloutBatch(arrays=arrays, version=version, worker_id=worker_id, meta=meta))
         if n_malformed:
-            self._client.incrby(self._malformed, n_malformed)
+            with contextlib.suppress(*UNREACHABLE):
+                self._client.incrby(self._malformed, n_malformed)
         return out
 
     def depth(self) -> int:

@@ -111,13 +111,22 @@ class WeightStore:
 
     # -- writing ----------------------------------------------------------------------------
     def publish(
-        self, tensors: dict[str, torch.Tensor], *, config: dict, version: int | None = None, keep: int | None = None
+        self,
+        tensors: dict[str, torch.Tensor],
+        *,
+        config: dict,
+        version: int | None = None,
+        keep: int | None = None,
+        idempotent: bool = False,
     ) -> int:
         """Store `tensors` with `config` as a new version and move `latest` to it; return the version.
 
         version: None takes latest + 1 (1 for the first); an explicit version must be newer than
         `latest`, else WeightStoreError (also when a concurrent publisher got there first).
         keep: then `prune(keep)` (None keeps every version).
+        idempotent: an explicit `version` already committed with these very bytes and config is
+        returned instead of refused: the retry of a publish whose commit went through but whose
+        reply was lost with the connection.
         """
         try:
             config_json = json.dumps(config, sort_keys=True)
@@ -128,10 +137,12 @@ class WeightStore:
             version = (latest or 0) + 1
         elif not isinstance(version, int) or isinstance(version, bool) or version < 0:
             raise ValueError(f"version must be a non-negative int, got {version!r}")
+        blob = pack_tensors(tensors)
         if latest is not None and version <= latest:
+            if idempotent and self._committed_as(version, blob, config_json):
+                return version
             raise WeightStoreError(f"run {self.run_id!r}: version {version} is not newer than latest {latest}")
 
-        blob = pack_tensors(tensors)
         blob_id = uuid.uuid4().hex
         n_chunks = max(1, -(-len(blob) // self.chunk_bytes))
         chunk_keys = [self._chunk_key(blob_id, i) for i in range(n_chunks)]
@@ -169,6 +180,10 @@ class WeightStore:
             f"run {self.run_id!r}: chunk {value} of version {version} expired before commit "
             f"(upload slower than upload_ttl_s={self.upload_ttl_s})"
         )
+
+    def _committed_as(self, version: int, blob: bytes, config_json: str) -> bool:
+        sha, config = self._client.hmget(self._version_key(version), ["sha256", "config"])
+        return sha is not None and sha.decode() == hashlib.sha256(blob).hexdigest() and config.decode() == config_json
 
     def _discard(self, chunk_keys: list[str]) -> None:
         with contextlib.suppress(redis.RedisError):  # best effort: the upload TTL removes them anyway

@@ -101,8 +101,28 @@ def test_a_learner_restored_from_its_train_state_takes_the_same_next_step(sft_ch
     tensors, scalars = a.train_state()
     b = _learner(sft_checkpoint, **kw)
     b.agent.load_tensors(a.agent.tensors())
-    b.load_train_state({k: v.clone() for k, v in tensors.items()}, scalars)
+    b.load_train_state(tensors, scalars)  # a snapshot, not the live state (train_state copies)
     a.update(segments)
     b.update(segments)
     for (name, pa), pb in zip(a.agent.named_parameters(), b.agent.parameters(), strict=True):
         assert torch.equal(pa, pb), name
+
+
+def test_a_train_state_saved_by_an_unfused_adam_resumes_into_the_fused_one(sft_checkpoint, segments):
+    """Checkpoints written before the learner used the fused Adam keep working, and stay fused."""
+    kw = dict(critic_warmup_updates=0, epochs=1, minibatch=8)
+    old = _learner(sft_checkpoint, **kw)
+    groups = [{k: v for k, v in g.items() if k != "fused"} for g in old.optimizer.param_groups]
+    old.optimizer = torch.optim.Adam(groups, eps=1e-6, fused=False)  # the per-tensor loop
+    old.update(segments)
+    tensors, scalars = old.train_state()
+    new = _learner(sft_checkpoint, **kw)
+    new.agent.load_tensors(old.agent.tensors())
+    new.load_train_state(tensors, scalars)
+    assert all(g["fused"] for g in new.optimizer.param_groups) and not old.optimizer.param_groups[0]["fused"]
+    start = [p.detach().clone() for p in old.agent.parameters()]
+    old.update(segments)
+    new.update(segments)
+    # the same Adam step from the same moments, up to the two implementations' float rounding
+    for (name, pa), pb, p0 in zip(old.agent.named_parameters(), new.agent.parameters(), start, strict=True):
+        torch.testing.assert_close(pb.detach() - p0, pa.detach() - p0, rtol=1e-3, atol=1e-9, msg=name)

@@ -228,6 +228,10 @@ def test_require_redis_names_the_url_and_where_it_came_from():
         require_redis(url, source="REDIS_URL", timeout_s=1.0)
     with local_redis_server() as up:
         require_redis(up, source="REDIS_URL")
+    secret = f"redis://user:s3cret@127.0.0.1:{free_port()}/0"
+    with pytest.raises(RedisUnreachableError) as err:
+        require_redis(secret, source="REDIS_URL", timeout_s=1.0)
+    assert "s3cret" not in str(err.value) and "redis://user:***@127.0.0.1" in str(err.value)
 
 
 def test_local_redis_server_persistence(tmp_path):
@@ -306,6 +310,22 @@ def test_weights_versions_only_move_forward(redis_client):
     # Refused publishes leave no chunks behind: only the four committed blobs remain.
     chunks = sum(store.info(v).n_chunks for v in store.versions())
     assert len(list(redis_client.scan_iter(match="structrl:run:run1:weights:blob:*"))) == chunks
+
+
+def test_an_idempotent_publish_returns_a_version_committed_with_the_same_bytes(redis_client):
+    """The retry of a publish whose reply was lost finds its own commit; anything else at a
+    committed version is still refused."""
+    store = WeightStore(redis_client, "run1", chunk_bytes=4096)
+    assert store.publish(_weights(1), config={"a": 1}, version=3) == 3
+    assert store.publish(_weights(1), config={"a": 1}, version=3, idempotent=True) == 3
+    for tensors, config in ((_weights(2), {"a": 1}), (_weights(1), {"a": 2})):
+        with pytest.raises(WeightStoreError, match="not newer"):
+            store.publish(tensors, config=config, version=3, idempotent=True)
+    with pytest.raises(WeightStoreError, match="not newer"):
+        store.publish(_weights(1), config={"a": 1}, version=3)
+    with pytest.raises(WeightStoreError, match="not newer"):  # an older version is not "this one"
+        store.publish(_weights(1), config={"a": 1}, version=2, idempotent=True)
+    assert store.versions() == [3] and len(list(redis_client.scan_iter(match="structrl:run:run1:weights:blob:*"))) == 1
 
 
 def test_weights_corrupt_or_missing_chunk_raises(redis_client):

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -201,3 +202,41 @@ def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_
     push(2)
     stats = learner.step()
     assert stats["stale_dropped"] == 2 and stats["staleness"] == 0.0 and stats["version"] == 3
+
+
+def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_path, sft_checkpoint):
+    """No rollouts for `timeout` seconds ends a run; seconds without Redis do not count."""
+    port, data = free_port(), tmp_path / "redis"
+    agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
+    collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
+    segments = []
+    for _ in range(2):
+        seg, st, steps = collector.collect(4)
+        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
+                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        segments.append(seg)
+    with local_redis_server(port=port, data_dir=data, persistent=True) as url:
+        learner = LearnerService(
+            LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "run"), segments_per_update=2,
+                          ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8), metrics_port=None),
+            redis_url=url, run_id="wait",
+        )  # fmt: skip
+    done, back = threading.Event(), threading.Event()
+
+    def outage_then_rollouts():  # Redis is down for 3 s, then the segments arrive
+        time.sleep(3.0)
+        with local_redis_server(port=port, data_dir=data, persistent=True) as again:
+            queue = RolloutQueue(connect(again), "wait", max_staleness=1)
+            for seg in segments:
+                queue.push(seg, version=0, worker_id="w")
+            back.set()
+            done.wait(60.0)
+
+    server = threading.Thread(target=outage_then_rollouts, daemon=True)
+    server.start()
+    try:
+        stats = learner.step(timeout=1.0)
+        assert back.is_set() and stats["version"] == 1 and learner.redis.waited_s >= 2.0
+    finally:
+        done.set()
+        server.join(timeout=30.0)
