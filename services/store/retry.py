@@ -53,8 +53,9 @@ class Backoff:
 class RedisRetry:
     """Call `op()` until it gets through Redis: `retry(lambda: queue.push(...))`.
 
-    `waited_s` totals the time from an operation's first failure to its success (a caller
-    with its own deadline, the learner waiting for rollouts, leaves that time out); `on_retry` is called once per failed
+    `waited_s` totals the time from an operation's first failure to the start of its
+    successful attempt (a caller with its own deadline, the learner waiting for rollouts, leaves
+    that time out); `on_retry` is called once per failed
     attempt (a metrics counter).
     """
 
@@ -77,6 +78,7 @@ class RedisRetry:
         self.backoff.reset()
         first_failure = None
         while True:
+            attempt = time.monotonic()
             try:
                 result = op()
             except _REFUSED:
@@ -90,8 +92,8 @@ class RedisRetry:
                 self.log.warning("%s: Redis unreachable (%s); retrying in %.1f s", self.what, e, self.backoff.delay_s)
                 self.backoff.sleep()
                 continue
-            if first_failure is not None:  # the failed attempts' own time (connect timeouts) included
-                self.waited_s += time.monotonic() - first_failure
+            if first_failure is not None:  # failed attempts (connect timeouts) and sleeps, to this attempt
+                self.waited_s += attempt - first_failure
             return result
 
 

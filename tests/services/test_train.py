@@ -18,6 +18,7 @@ from services.learner.service import LearnerConfig, LearnerService
 from services.rollout.segments import SegmentCollector
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
+from services.store.retry import Backoff
 from services.train import TrainConfig, Trainer, train
 from structrl.agent import Agent, ExplorationSpec
 from structrl.envs import ChunkedEnv, EnvSpec
@@ -223,10 +224,13 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
         )  # fmt: skip
     done, back = threading.Event(), threading.Event()
 
-    def outage_then_rollouts():  # Redis is down for 3 s, then the segments arrive
+    learner.redis.backoff = Backoff(first_s=0.05, max_s=0.2)  # back within 0.2 s of Redis
+
+    def outage_then_rollouts():  # Redis is down for 3 s, the segments arrive 1.5 s after it is back
         time.sleep(3.0)
         with local_redis_server(port=port, data_dir=data, persistent=True) as again:
             queue = RolloutQueue(connect(again), "wait", max_staleness=1)
+            time.sleep(1.5)
             for seg in segments:
                 queue.push(seg, version=0, worker_id="w")
             back.set()
@@ -235,8 +239,9 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
     server = threading.Thread(target=outage_then_rollouts, daemon=True)
     server.start()
     try:
-        stats = learner.step(timeout=1.0)
-        assert back.is_set() and stats["version"] == 1 and learner.redis.waited_s >= 2.0
+        # 4.5 s without rollouts, 1.5 s of them with Redis up: within a 2 s timeout
+        stats = learner.step(timeout=2.0)
+        assert back.is_set() and stats["version"] == 1 and learner.redis.waited_s >= 2.5
     finally:
         done.set()
         server.join(timeout=30.0)
