@@ -40,9 +40,9 @@ from structrl.checkpoint import (
     checkpoint_name,
     find_latest,
     load_checkpoint,
+    load_optimizer_state,
     load_train_state,
     mark_latest,
-    load_optimizer_state,
     optimizer_state_to_files,
 )
 from structrl.exploration import Sampled
