@@ -39,19 +39,19 @@ class Window:
 
         self.root, self.tree = psutil.Process(), tree
 
-    def _cpu(self) -> dict[str, float]:
-        """CPU seconds (user + system) so far, summed by role (see `_role`)."""
+    def _cpu(self) -> dict[int, tuple[str, float]]:
+        """pid -> (role, CPU seconds so far, user + system); roles as in `_role`."""
         import psutil
 
-        total: dict[str, float] = {}
+        out = {}
         for p in [self.root, *(self.root.children(recursive=True) if self.tree else [])]:
             try:
                 t = p.cpu_times()  # the process's own times, not the reaped-children fields
                 role = "driver" if p.pid == self.root.pid else _role(" ".join(p.cmdline()))
             except psutil.NoSuchProcess:
                 continue
-            total[role] = total.get(role, 0.0) + t.user + t.system
-        return total
+            out[p.pid] = (role, t.user + t.system)
+        return out
 
     @staticmethod
     def _stat() -> tuple[int, int]:
@@ -64,8 +64,9 @@ class Window:
         return self
 
     def stop(self, env_steps: int) -> dict:
-        wall, cpu1 = time.perf_counter() - self.t0, self._cpu()
-        by_role = {r: cpu1[r] - self.cpu0.get(r, 0.0) for r in cpu1}
+        wall, by_role = time.perf_counter() - self.t0, {}
+        for pid, (role, cpu) in self._cpu().items():  # per process: one that exited meanwhile is left out
+            by_role[role] = by_role.get(role, 0.0) + cpu - self.cpu0.get(pid, (role, 0.0))[1]
         steal, total = (b - a for a, b in zip(self.stat0, self._stat(), strict=True))
         out = {"env_steps": env_steps, "seconds": round(wall, 2), "env_steps_per_s": round(env_steps / wall, 1),
                "cpu_ms_per_env_step": round(1000 * sum(by_role.values()) / env_steps, 3),
