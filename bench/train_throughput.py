@@ -18,6 +18,10 @@ role (rollout workers, learner, evaluator, redis, driver, Ray's own processes).
 Also reports learner updates/s and publish-to-rollout latency (p50/p95: time from a version's
 publication until a worker acts with it, from the Redis weight-store timestamps).
 
+The system runs as `structrl train` does (segments of the task preset's 32 chunks, 24 segments
+per PPO update); `--segment-chunks 16 --segments-per-update 0` (2 segments per worker per update)
+makes the learner update ~10x as often, which is what earlier sessions measured.
+
 Usage: python bench/train_throughput.py --checkpoint runs/sft10/PushCube-v1/checkpoints/latest
 """
 
@@ -128,11 +132,11 @@ def bare_parallel(checkpoint: str, env_steps: int, segment_chunks: int, n: int =
             "steal_share": max(r["steal_share"] for r in rates)}  # fmt: skip
 
 
-def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) -> dict:
+def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, per_update: int | None) -> dict:
     from services.train import TrainConfig, Trainer
 
     cfg = TrainConfig(checkpoint=checkpoint, workers=workers, segment_chunks=segment_chunks,
-                      segments_per_update=2 * workers, max_iterations=iterations + 1, eval_every=10**6,
+                      segments_per_update=per_update or 2 * workers, max_iterations=iterations + 1, eval_every=10**6,
                       checkpoint_every=10**6, out_dir="/tmp/structrl-bench", run_id=f"bench-w{workers}",
                       tensorboard=False)  # fmt: skip
     trainer = Trainer(cfg, log=lambda *_: None)
@@ -150,6 +154,7 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) 
         return {"workers": workers, **measured, "updates_per_s": round(iterations / wall, 3),
                 "update_seconds_mean": round(float(np.mean([s["update_seconds"] for s in stats])), 3),
                 "staleness_mean": round(float(np.mean([s["staleness"] for s in stats])), 3),
+                "stale_dropped_segments": stats[-1]["stale_dropped"] - first["stale_dropped"],
                 "publish_to_rollout_p50_s": state["weight_latency_p50"],
                 "publish_to_rollout_p95_s": state["weight_latency_p95"],
                 "latency_samples": state["weight_latency_count"]}  # fmt: skip
@@ -160,15 +165,18 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int) 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--iterations", type=int, default=10)
-    ap.add_argument("--segment-chunks", type=int, default=16)
+    ap.add_argument("--iterations", type=int, default=8)
+    # defaults: what `structrl train` runs (the task preset's 32-chunk segments, 24 per update);
+    # --segment-chunks 16 --segments-per-update 0 is the learner-heavy setting of earlier sessions
+    ap.add_argument("--segment-chunks", type=int, default=32)
+    ap.add_argument("--segments-per-update", type=int, default=24, help="0: 2 per worker")
     args = ap.parse_args()
     bare = bare_loop(args.checkpoint, 3000, args.segment_chunks)
     bare2 = bare_parallel(args.checkpoint, 3000, args.segment_chunks)
     out = {"bare": bare, "bare_x2": bare2,
            "machine_scaling_2_over_1": round(bare2["env_steps_per_s"] / bare["env_steps_per_s"], 3)}  # fmt: skip
     for w in (1, 2):
-        out[f"system_{w}"] = system(args.checkpoint, w, args.iterations, args.segment_chunks)
+        out[f"system_{w}"] = system(args.checkpoint, w, args.iterations, args.segment_chunks, args.segments_per_update)
     # the bare loop again: a host whose speed drifts during the run shows as a gap between the two
     out["bare_after"] = bare_loop(args.checkpoint, 3000, args.segment_chunks)
     rate = lambda k: out[k]["env_steps_per_s"]  # noqa: E731
