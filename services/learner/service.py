@@ -70,6 +70,9 @@ class LearnerService:
             extra = load_checkpoint(resume).extra
             self.env_steps = int(extra.get("env_steps", 0))
             self.iteration = int(extra.get("iteration", 0))
+        # segments waiting from before this learner (a restart, a reused run id) were collected
+        # for a learner that is gone, maybe with other settings (segment length): not this one's
+        self.redis(self.queue.clear)
         latest = self.redis(self.weights.latest_version)
         self.version = -1 if latest is None else latest
         self.resumed_from = str(resume) if resume else None

@@ -245,3 +245,29 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
     finally:
         done.set()
         server.join(timeout=30.0)
+
+
+def test_a_starting_learner_drops_the_segments_left_from_before_it(tmp_path, sft_checkpoint, redis_url):
+    """A reused run id or a restarted learner finds segments of a gone learner in the queue,
+    here of another length: they are dropped, not stacked with this learner's."""
+    queue = RolloutQueue(connect(redis_url), "left", max_staleness=1)
+    agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
+    collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
+
+    def push(chunks):
+        seg, st, steps = collector.collect(chunks)
+        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
+                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        queue.push(seg, version=0, worker_id="w")
+
+    push(3)
+    learner = LearnerService(
+        LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "left"), segments_per_update=2,
+                      ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8), metrics_port=None),
+        redis_url=redis_url, run_id="left",
+    )  # fmt: skip
+    assert queue.depth() == 0
+    push(4)
+    push(4)
+    stats = learner.step(timeout=30.0)
+    assert stats["version"] == 1 and stats["transitions"] == 8
