@@ -29,6 +29,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import tempfile
 import time
 
 import numpy as np
@@ -135,9 +137,10 @@ def bare_parallel(checkpoint: str, env_steps: int, segment_chunks: int, n: int =
 def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, per_update: int | None) -> dict:
     from services.train import TrainConfig, Trainer
 
+    out_dir = tempfile.mkdtemp(prefix="structrl-bench-")  # a fresh run: no queue or versions of an earlier one
     cfg = TrainConfig(checkpoint=checkpoint, workers=workers, segment_chunks=segment_chunks,
                       segments_per_update=per_update or 2 * workers, max_iterations=iterations + 1, eval_every=10**6,
-                      checkpoint_every=10**6, out_dir="/tmp/structrl-bench", run_id=f"bench-w{workers}",
+                      checkpoint_every=10**6, out_dir=out_dir, run_id=f"bench-w{workers}",
                       tensorboard=False)  # fmt: skip
     trainer = Trainer(cfg, log=lambda *_: None)
     try:
@@ -160,6 +163,7 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, 
                 "latency_samples": state["weight_latency_count"]}  # fmt: skip
     finally:
         trainer.close()
+        shutil.rmtree(out_dir, ignore_errors=True)
 
 
 def main() -> None:
