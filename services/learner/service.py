@@ -76,8 +76,9 @@ class LearnerService:
         latest = self.redis(self.weights.latest_version)
         self.version = -1 if latest is None else latest
         self.resumed_from = str(resume) if resume else None
-        if latest is None or resume is not None:
-            self.publish()  # workers act with exactly the learner's weights from the start
+        # workers act with exactly the learner's weights from the start, also where the store
+        # holds versions this learner did not make (no checkpoint of them to resume from)
+        self.publish()
         self.metrics_port = (
             serve(self.metrics.registry, port=cfg.metrics_port) if cfg.metrics_port is not None else None
         )

@@ -249,25 +249,33 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
 
 def test_a_starting_learner_drops_the_segments_left_from_before_it(tmp_path, sft_checkpoint, redis_url):
     """A reused run id or a restarted learner finds segments of a gone learner in the queue,
-    here of another length: they are dropped, not stacked with this learner's."""
+    here of another length: they are dropped, not stacked with this learner's. It publishes its
+    own weights over the gone learner's."""
     queue = RolloutQueue(connect(redis_url), "left", max_staleness=1)
     agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
 
-    def push(chunks):
+    def push(chunks, version):
         seg, st, steps = collector.collect(chunks)
         seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
                    ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
-        queue.push(seg, version=0, worker_id="w")
+        queue.push(seg, version=version, worker_id="w")
 
-    push(3)
+    push(3, 5)
+    other = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
+    torch.nn.init.normal_(next(other.model.parameters()))
+    WeightStore(connect(redis_url), "left").publish(other.tensors(), config=other.config_dict(), version=5)
     learner = LearnerService(
         LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "left"), segments_per_update=2,
                       ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8), metrics_port=None),
         redis_url=redis_url, run_id="left",
     )  # fmt: skip
     assert queue.depth() == 0
-    push(4)
-    push(4)
+    # and the store's newest version (another learner's weights, no checkpoint of them here) is
+    # followed by this learner's own, so the workers act with them
+    _, published, _ = WeightStore(connect(redis_url), "left").load()
+    assert learner.version == 6 and all(torch.equal(published[k], v) for k, v in learner.agent.tensors().items())
+    push(4, 6)
+    push(4, 6)
     stats = learner.step(timeout=30.0)
-    assert stats["version"] == 1 and stats["transitions"] == 8
+    assert stats["version"] == 7 and stats["transitions"] == 8
