@@ -131,8 +131,8 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, tensors: dict[str, to
     (fused, foreach) stay the running optimizer's: they are the code's choice, not the run's, and
     a checkpoint saved by an unfused optimizer would otherwise switch the fused one off."""
     state = optimizer_state_from_files(tensors, scalars)
-    state["param_groups"] = [{**saved, **{k: own[k] for k in ("fused", "foreach") if k in own}}
-                             for saved, own in zip(state["param_groups"], optimizer.param_groups, strict=True)]  # fmt: skip
+    pairs = zip(state["param_groups"], optimizer.param_groups, strict=True)
+    state["param_groups"] = [{**saved, **{k: own[k] for k in ("fused", "foreach") if k in own}} for saved, own in pairs]
     optimizer.load_state_dict(state)
 
 
