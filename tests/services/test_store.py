@@ -325,7 +325,9 @@ def test_an_idempotent_publish_returns_a_version_committed_with_the_same_bytes(r
         store.publish(_weights(1), config={"a": 1}, version=3)
     with pytest.raises(WeightStoreError, match="not newer"):  # an older version is not "this one"
         store.publish(_weights(1), config={"a": 1}, version=2, idempotent=True)
-    assert store.versions() == [3] and len(list(redis_client.scan_iter(match="structrl:run:run1:weights:blob:*"))) == 1
+    # refused publishes leave no chunks behind: only version 3's blob remains
+    chunks = list(redis_client.scan_iter(match="structrl:run:run1:weights:blob:*"))
+    assert store.versions() == [3] and len(chunks) == store.info(3).n_chunks > 1
 
 
 def test_weights_corrupt_or_missing_chunk_raises(redis_client):
