@@ -22,7 +22,7 @@ import torch
 
 def main() -> None:
     from services.learner.ppo import PPOLearner
-    from services.rollout.segments import SegmentCollector
+    from services.rollout.segments import SegmentCollector, with_episode_stats
     from services.train import TrainConfig, Trainer
     from structrl.agent import Agent
     from structrl.envs import ChunkedEnv
@@ -40,10 +40,7 @@ def main() -> None:
     collector = SegmentCollector(agent, ChunkedEnv(trainer.train_env), worker_seed=0)
     segments = []
     for _ in range(cfg.segments_per_update):
-        seg, stats, steps = collector.collect(trainer.segment_chunks)
-        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(stats.returns, np.float32),
-                   ep_success=np.asarray(stats.successes), ep_length=np.asarray(stats.lengths))  # fmt: skip
-        segments.append(seg)
+        segments.append(with_episode_stats(*collector.collect(trainer.segment_chunks)))
     ppo = dataclasses.replace(cfg.ppo, critic_warmup_updates=0, target_kl=None)
     out = {"device": args.device, "threads": args.threads, "segments": len(segments),
            "transitions": len(segments) * trainer.segment_chunks}  # fmt: skip

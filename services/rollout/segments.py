@@ -29,6 +29,16 @@ class EpisodeStats:
     lengths: list[int] = field(default_factory=list)
 
 
+def with_episode_stats(seg: dict[str, np.ndarray], stats: EpisodeStats, env_steps: int) -> dict[str, np.ndarray]:
+    """`seg` with what the learner reads beside the transitions: the env steps it took and the
+    episodes that ended in it (returns, successes, lengths). Returns `seg`, filled in place."""
+    seg["env_steps"] = np.asarray(env_steps, np.int64)
+    seg["ep_return"] = np.asarray(stats.returns, np.float32)
+    seg["ep_success"] = np.asarray(stats.successes, bool)
+    seg["ep_length"] = np.asarray(stats.lengths, np.int64)
+    return seg
+
+
 class SegmentCollector:
     """Segments from every sub-env of a ChunkedEnv: one ManiSkill CPU env, or N GPU-vectorised
     ones acting as one batch. A sub-env whose episode ends is reset alone, with its own seed

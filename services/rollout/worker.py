@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from services.metrics import RolloutMetrics, serve
-from services.rollout.segments import SegmentCollector
+from services.rollout.segments import SegmentCollector, with_episode_stats
 from services.store import RolloutQueue, RunRegistry, WeightStore, connect
 from services.store.keys import run_key
 from services.store.retry import RedisRetry
@@ -81,10 +81,7 @@ class RolloutWorker:
         m = self.metrics
         steps = episodes = 0
         for i, (seg, stats, env_steps) in enumerate(parts):
-            seg["env_steps"] = np.asarray(env_steps, np.int64)
-            seg["ep_return"] = np.asarray(stats.returns, np.float32)
-            seg["ep_success"] = np.asarray(stats.successes, bool)
-            seg["ep_length"] = np.asarray(stats.lengths, np.int64)
+            with_episode_stats(seg, stats, env_steps)
             seg["weight_latency"] = np.asarray(self._latencies if i == 0 else [], np.float64)
             self.redis(lambda seg=seg: self.queue.push(seg, version=self.version, worker_id=self.name))
             steps += env_steps

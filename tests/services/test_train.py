@@ -9,13 +9,12 @@ import sys
 import threading
 import time
 
-import numpy as np
 import pytest
 import torch
 
 from services.learner.ppo import PPOConfig
 from services.learner.service import LearnerConfig, LearnerService
-from services.rollout.segments import SegmentCollector
+from services.rollout.segments import SegmentCollector, with_episode_stats
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
 from services.store.retry import Backoff
@@ -185,9 +184,7 @@ def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_
     queue = RolloutQueue(client, "stale", max_staleness=1)
 
     def push(version):
-        seg, st, steps = collector.collect(4)
-        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
-                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        seg = with_episode_stats(*collector.collect(4))
         queue.push(seg, version=version, worker_id="w")
 
     for _ in range(2):
@@ -212,9 +209,7 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
     segments = []
     for _ in range(2):
-        seg, st, steps = collector.collect(4)
-        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
-                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        seg = with_episode_stats(*collector.collect(4))
         segments.append(seg)
     with local_redis_server(port=port, data_dir=data, persistent=True) as url:
         learner = LearnerService(
@@ -256,9 +251,7 @@ def test_a_starting_learner_drops_the_segments_left_from_before_it(tmp_path, sft
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
 
     def push(chunks, version):
-        seg, st, steps = collector.collect(chunks)
-        seg.update(env_steps=np.asarray(steps), ep_return=np.asarray(st.returns, np.float32),
-                   ep_success=np.asarray(st.successes), ep_length=np.asarray(st.lengths))  # fmt: skip
+        seg = with_episode_stats(*collector.collect(chunks))
         queue.push(seg, version=version, worker_id="w")
 
     push(3, 5)
