@@ -310,6 +310,7 @@ class Trainer:
         evals = (self.run_dir / "evals.jsonl").open("a")
         seeds = [cfg.eval_seed + i for i in range(cfg.eval_episodes)]
         state = ray.get(run.learner.state.remote())
+        registry = RunRegistry(connect(run.redis_url))
         if state["resumed_from"]:
             self.log(f"resumed from {state['resumed_from']} at iteration {state['iteration']}, "
                      f"{state['env_steps']} env steps, version {state['version']}")  # fmt: skip
@@ -350,13 +351,12 @@ class Trainer:
                        "version": stats["version"], "final_eval_success": last_eval, "checkpoint": path,
                        "worker_restarts": run.restarts, "run_dir": str(self.run_dir)}  # fmt: skip
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))  # before Redis can stall
-            registry = RunRegistry(connect(run.redis_url))
             self.redis(lambda: registry.update_summary(self.run_id, summary))
             self.redis(lambda: registry.set_status(self.run_id, "finished"))
             return summary
         except BaseException:
             with contextlib.suppress(*UNREACHABLE):  # the error that ended the run is the one to see
-                RunRegistry(connect(run.redis_url)).set_status(self.run_id, "failed")
+                registry.set_status(self.run_id, "failed")
             raise
         finally:
             history.close()
