@@ -20,7 +20,7 @@ publication until a worker acts with it, from the Redis weight-store timestamps)
 
 The system runs as `structrl train` does (segments of the task preset's 32 chunks, 24 segments
 per PPO update); `--segment-chunks 16 --segments-per-update 0` (2 segments per worker per update)
-makes the learner update ~10x as often, which is what earlier sessions measured.
+makes the learner update ~10x as often (the learner-heavy setting; docs/RESULTS.md has both).
 
 Usage: python bench/train_throughput.py --checkpoint runs/sft10/PushCube-v1/checkpoints/latest
 """
@@ -171,7 +171,7 @@ def main() -> None:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--iterations", type=int, default=8)
     # defaults: what `structrl train` runs (the task preset's 32-chunk segments, 24 per update);
-    # --segment-chunks 16 --segments-per-update 0 is the learner-heavy setting of earlier sessions
+    # --segment-chunks 16 --segments-per-update 0: the learner-heavy setting (learner updates ~10x as often)
     ap.add_argument("--segment-chunks", type=int, default=32)
     ap.add_argument("--segments-per-update", type=int, default=24, help="0: 2 per worker")
     args = ap.parse_args()
