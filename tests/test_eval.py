@@ -43,6 +43,8 @@ def _cli(*args, check=True):
 
 
 def test_cli_sft_then_eval_writes_a_report_and_video(tmp_path, pushcube_demos):
+    """The report's figures are the aggregates of the episodes it lists, and those episodes are the
+    checkpoint's deterministic policy on the fixed seeds: evaluated again in-process, they repeat."""
     out = tmp_path / "run"
     _cli(
         "sft",
@@ -76,14 +78,39 @@ def test_cli_sft_then_eval_writes_a_report_and_video(tmp_path, pushcube_demos):
         str(report_path),
     )
     report = json.loads(report_path.read_text())
+    episodes = report["episodes"]
     assert report["num_episodes"] == 2 and report["env_steps"] == 20
-    assert 0.0 <= report["success_at_end"] <= 1.0
+    assert [e["seed"] for e in episodes] == [100_000, 100_001]  # the CLI's default fixed seeds
+    assert report["env_steps"] == sum(e["steps"] for e in episodes)
+    assert report["success_at_end"] == np.mean([e["success_at_end"] for e in episodes])
+    assert report["success_once"] == np.mean([e["success_once"] for e in episodes])
+    assert report["mean_reward"] == pytest.approx(np.mean([e["reward"] for e in episodes]))
+    assert report["mean_length"] == np.mean([e["steps"] for e in episodes])
+    assert f"success at end {report['success_at_end']:.1%}, success once {report['success_once']:.1%}" in r.stdout
+
+    from structrl.policy import FlowPolicy
+
+    policy = FlowPolicy.from_checkpoint(out / "checkpoints" / "latest")
+    again = evaluate(
+        lambda obs, gen: policy.act(obs, generator=gen),
+        EnvSpec(task="PushCube-v1", control_mode=policy.config.control_mode, max_episode_steps=10, backend="cpu"),
+        [e["seed"] for e in episodes],
+    )
+    for e, a in zip(episodes, again.episodes, strict=True):
+        assert (a.seed, a.steps, a.success_at_end, a.success_once) == (
+            e["seed"],
+            e["steps"],
+            e["success_at_end"],
+            e["success_once"],
+        )
+        assert a.reward == pytest.approx(e["reward"], rel=1e-4, abs=1e-6)
+    # The rewards tell the two seeds apart: the check above compares episodes, not constants.
+    assert episodes[0]["reward"] != episodes[1]["reward"]
     assert len(report["videos"]) == 1 and (tmp_path / "videos").exists()
     import imageio.v2 as imageio
 
     frames = imageio.mimread(report["videos"][0])
     assert len(frames) >= 3 and np.asarray(frames[0]).std() > 0  # really rendered
-    assert "success at end" in r.stdout
 
 
 @pytest.mark.parametrize(
