@@ -1,5 +1,6 @@
-"""Atomic output directories: a run writes into a hidden sibling and renames it at the end,
-so an interrupted run never leaves something that looks complete."""
+"""Atomic output directories (a run writes into a hidden sibling and renames it at the end, so
+an interrupted run never leaves something that looks complete) and the file checksums that
+manifests record."""
 
 from __future__ import annotations
 
@@ -29,16 +30,6 @@ def atomic_dir(final: str | Path) -> Iterator[Path]:
         final.rename(old)
     tmp.rename(final)
     shutil.rmtree(old, ignore_errors=True)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def sha256_file(path: str | Path) -> str:
