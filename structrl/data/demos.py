@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import queue
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, fields
@@ -122,7 +123,7 @@ class _StepRecorder:
 
     def step(self, action):
         out = self._env.step(action)
-        obs, reward, terminated, truncated, info = out
+        obs, reward, terminated, _, info = out
         if not self.done:  # stop recording at the first success (or termination)
             self.obs.append(_flat(obs))
             self.actions.append(np.asarray(_np(action), np.float32).reshape(-1))
@@ -252,31 +253,68 @@ class _ActionLog:
         return self._env.step(action)
 
 
-_WORKER: _Worker | _CorrectorWorker | None = None
+def _episode_source(cfg: DemoConfig) -> _Worker | _CorrectorWorker:
+    return _CorrectorWorker(cfg) if cfg.resolved_source == "corrector" else _Worker(cfg)
 
 
-def _init_worker(cfg: DemoConfig) -> None:
-    global _WORKER
-    _WORKER = _CorrectorWorker(cfg) if cfg.resolved_source == "corrector" else _Worker(cfg)
-
-
-def _run_seed(seed: int) -> tuple[int, Episode | None]:
-    assert _WORKER is not None
-    return seed, _WORKER(seed)
+def _produce(cfg: DemoConfig, seeds: list[int], out) -> None:
+    """One worker process: builds its envs once, then puts (seed, episode or None, error or None)
+    for each of its seeds, in order; the first error ends it."""
+    try:
+        source = _episode_source(cfg)
+        for seed in seeds:
+            out.put((seed, source(seed), None))
+    except Exception as e:  # handed to the parent, which raises it where the seed is consumed
+        out.put((None, None, e))
 
 
 def iter_demos(cfg: DemoConfig) -> Iterator[tuple[int, Episode | None]]:
-    """(seed, episode or None) in seed order; deterministic whatever the number of workers."""
-    seeds = range(cfg.seed, cfg.seed + (cfg.max_attempts or 5 * cfg.num_demos))
+    """(seed, episode or None) in seed order; deterministic whatever the number of workers.
+
+    With several workers, worker k takes every k-th seed and runs ahead of the consumer; the
+    seeds are then read back round-robin, which is seed order. Stopping early (enough demos)
+    terminates the workers.
+    """
+    seeds = list(range(cfg.seed, cfg.seed + (cfg.max_attempts or 5 * cfg.num_demos)))
     if cfg.workers == 1:
-        _init_worker(cfg)
+        source = _episode_source(cfg)
         for s in seeds:
-            yield _run_seed(s)
+            yield s, source(s)
         return
     ctx = mp.get_context("spawn")
-    with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=(cfg,)) as pool:
-        yield from pool.imap(_run_seed, seeds, chunksize=1)
-        pool.terminate()
+    queues = [ctx.Queue() for _ in range(cfg.workers)]
+    procs = [ctx.Process(target=_produce, args=(cfg, seeds[k :: cfg.workers], q), daemon=True)
+             for k, q in enumerate(queues)]  # fmt: skip
+    for p in procs:
+        p.start()
+    try:
+        for i, expected in enumerate(seeds):
+            seed, ep, error = _next_result(queues[i % cfg.workers], procs[i % cfg.workers])
+            if error is not None:
+                raise error
+            assert seed == expected, (seed, expected)
+            yield seed, ep
+    finally:
+        for p in procs:
+            p.terminate()
+        for p, q in zip(procs, queues, strict=True):
+            p.join()
+            q.close()
+
+
+def _next_result(results, proc) -> tuple:
+    """The next item a worker put, waiting as long as the worker lives (a worker that dies, say
+    in a segfault of the planner, raises here instead of hanging)."""
+    while True:
+        try:
+            return results.get(timeout=1.0)
+        except queue.Empty:
+            if not proc.is_alive():
+                break
+    try:  # what it put just before exiting
+        return results.get(timeout=1.0)
+    except queue.Empty:
+        raise RuntimeError(f"a demo worker exited (code {proc.exitcode}) before its seeds were done") from None
 
 
 def _check_replaceable(out_dir: Path, cfg: DemoConfig) -> None:
