@@ -231,11 +231,47 @@ def test_flow_noise_joint_log_prob_matches_a_slow_loop():
 
 
 def test_flow_sde_structured_uses_ar1_noise():
-    model = tiny_model()
-    scheme = make_scheme("flow_sde_structured", model, denoise_steps=4)
-    with torch.no_grad():
-        s = scheme.sample(model, ctx_for(model), torch.Generator().manual_seed(0))
-    assert scheme.noise is not None and torch.isfinite(s.log_prob).all()
+    """The executed noise of the stochastic step, (target - mean) / sigma with the mean from FACTS.md's
+    transition, is AR(1) along the chunk with the structured law's rho per group: its lag-1
+    correlation is rho, and whitening it with rho leaves uncorrelated unit-variance innovations.
+    Plain Flow-SDE, measured the same way, has no lag-1 correlation."""
+    from structrl.noise import StructuredNoiseConfig
+
+    chunk, steps, rows, draws = 16, 4, 512, 8
+    model = tiny_model(chunk=chunk)
+    groups = action_groups("pd_ee_delta_pose").to_dict()  # pos, rot, grip: the config's rho order
+    rho_of = dict(zip(groups, StructuredNoiseConfig().rho, strict=True))
+    times = flow_times(steps)
+
+    def standardised_noise(name):
+        scheme = make_scheme(name, model, denoise_steps=steps)
+        out = []
+        with torch.no_grad():
+            ctx = ctx_for(model, b=rows)
+            for i in range(draws):
+                s = scheme.sample(model, ctx, torch.Generator().manual_seed(i))
+                k = int(s.latent_index[0])
+                v, _ = model.velocity(s.latent, torch.full((rows,), times[k]), ctx)
+                mean, _ = reference_sde(s.latent.double(), v.double(), times[k], times[k + 1], 0.5)
+                out.append((s.target.double() - mean) / s.sigma.double())
+        return torch.cat(out)  # [draws * rows, C, D]
+
+    def lag_corr(z, lag):  # the noise has mean 0: products about 0, pooled over the group's dims
+        a, b = z[:, :-lag], z[:, lag:]
+        return float((a * b).mean() / (a.square().mean() * b.square().mean()).sqrt())
+
+    z = standardised_noise("flow_sde_structured")
+    plain = standardised_noise("flow_sde")
+    for name, dims in groups.items():
+        rho = rho_of[name]
+        n_pairs = z.shape[0] * (chunk - 2) * len(dims)
+        tol = 5 / math.sqrt(n_pairs)  # >= 5 standard errors of a lag correlation estimate
+        zg = z[:, :, dims]
+        assert lag_corr(zg, 1) == pytest.approx(rho, abs=tol), name
+        innovations = torch.cat([zg[:, :1], (zg[:, 1:] - rho * zg[:, :-1]) / math.sqrt(1 - rho * rho)], dim=1)
+        assert float(innovations.square().mean()) == pytest.approx(1.0, abs=5 * math.sqrt(2 / innovations.numel()))
+        assert abs(lag_corr(innovations, 1)) < tol and abs(lag_corr(innovations, 2)) < tol, name
+        assert abs(lag_corr(plain[:, :, dims], 1)) < tol, name
 
 
 def test_unknown_scheme():
