@@ -109,10 +109,10 @@ def run(args) -> Path:
 def evaluate_snapshots(run_dir: Path, checkpoint: str, method: str, sigma: float, episodes: int, seed: int) -> None:
     from safetensors.torch import load_file
 
-    from services.learner.awac import t1_agent
     from structrl.agent import ExplorationSpec
     from structrl.envs.maniskill import EnvSpec
     from structrl.evaluation import evaluate
+    from structrl.learners.awac import t1_agent
 
     data = json.loads((run_dir / "curve.json").read_text())
     agent = t1_agent(checkpoint, ExplorationSpec(method, sigma)).eval()

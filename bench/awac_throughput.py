@@ -57,13 +57,12 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
 
-    import torch
-
-    from services.learner.awac import AWACLearner, AWACLearnerConfig, t1_agent
+    from services.process import init_process
     from services.store import MixedSampler, ReplayBuffer, connect, local_redis_server
     from structrl.agent import ExplorationSpec
+    from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 
-    torch.set_num_threads(args.threads)
+    init_process(torch_threads=args.threads)
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp, local_redis_server() as url:
         client = connect(url)
@@ -81,8 +80,7 @@ def main() -> None:
             sampler.sample(args.batch, rng)
             lat.append(time.perf_counter() - t0)
         ckpt = args.checkpoint or _checkpoint(Path(tmp))
-        cfg = AWACLearnerConfig(checkpoint=ckpt, run_dir=tmp, batch_size=args.batch)
-        learner = AWACLearner(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), cfg)
+        learner = AWACLearner(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig())
         batches = [sampler.sample(args.batch, rng) for _ in range(8)]
         rates = {}
         for actor in (False, True):

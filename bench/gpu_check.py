@@ -30,10 +30,10 @@ def main() -> None:
     args = ap.parse_args()
     if not torch.cuda.is_available():
         raise SystemExit("no CUDA device: this check is for a GPU machine")
-    from services.learner.ppo import PPOConfig, PPOLearner
-    from services.rollout.segments import SegmentCollector
     from structrl.agent import Agent, ExplorationSpec
     from structrl.envs import ChunkedEnv, EnvSpec
+    from structrl.learners.ppo import PPOConfig, PPOLearner
+    from structrl.rollout import SegmentCollector
 
     agent = Agent.from_checkpoint(args.checkpoint, ExplorationSpec()).eval()
     spec = EnvSpec(task=agent.policy.task, control_mode=agent.policy.control_mode, backend="gpu",
@@ -52,14 +52,13 @@ def main() -> None:
                                                                                             atol=1e-5))}))  # fmt: skip
     collector = SegmentCollector(agent, env, worker_seed=0)
     t0 = time.perf_counter()
-    parts = collector.collect_all(args.chunks)
+    segs = collector.collect_all(args.chunks)
     dt = time.perf_counter() - t0
-    steps = sum(p[2] for p in parts)
-    print(json.dumps({"check": "collector", "segments": len(parts), "env_steps": steps, "env_steps_per_s": steps / dt,
-                      "episodes": sum(len(p[1].returns) for p in parts)}))  # fmt: skip
+    steps = sum(s.env_steps for s in segs)
+    print(json.dumps({"check": "collector", "segments": len(segs), "env_steps": steps, "env_steps_per_s": steps / dt,
+                      "episodes": sum(len(s.episodes.returns) for s in segs)}))  # fmt: skip
     learner = PPOLearner(Agent.from_checkpoint(args.checkpoint, ExplorationSpec()), PPOConfig(critic_warmup_updates=0),
                          device="cuda")  # fmt: skip
-    segs = [p[0] for p in parts]
     learner.update(segs)
     torch.cuda.synchronize()
     t0 = time.perf_counter()

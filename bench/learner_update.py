@@ -21,11 +21,12 @@ import torch
 
 
 def main() -> None:
-    from services.learner.ppo import PPOLearner
-    from services.rollout.segments import SegmentCollector, with_episode_stats
+    from services.process import init_process
     from services.train import TrainConfig, Trainer
     from structrl.agent import Agent
     from structrl.envs import ChunkedEnv
+    from structrl.learners.ppo import PPOLearner
+    from structrl.rollout import SegmentCollector
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint", required=True)
@@ -33,14 +34,12 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (the learner actor uses 1)")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    init_process(torch_threads=args.threads)
     cfg = TrainConfig(checkpoint=args.checkpoint)
     trainer = Trainer(cfg)
     agent = Agent.from_checkpoint(args.checkpoint, trainer.exploration).eval()
     collector = SegmentCollector(agent, ChunkedEnv(trainer.train_env), worker_seed=0)
-    segments = []
-    for _ in range(cfg.segments_per_update):
-        segments.append(with_episode_stats(*collector.collect(trainer.segment_chunks)))
+    segments = [collector.collect(trainer.segment_chunks) for _ in range(cfg.segments_per_update)]
     ppo = dataclasses.replace(cfg.ppo, critic_warmup_updates=0, target_kl=None)
     out = {"device": args.device, "threads": args.threads, "segments": len(segments),
            "transitions": len(segments) * trainer.segment_chunks}  # fmt: skip

@@ -34,7 +34,6 @@ import tempfile
 import time
 
 import numpy as np
-import torch
 
 
 class Window:
@@ -85,7 +84,7 @@ class Window:
 def _role(cmdline: str) -> str:
     """A process's part in a system measurement, from its command line (Ray names its actor
     processes ray::<Class>)."""
-    for role, mark in (("workers", "ray::RolloutWorker"), ("learner", "ray::LearnerService"),
+    for role, mark in (("workers", "ray::RolloutWorker"), ("learner", "ray::PPOLearnerService"),
                        ("evaluator", "ray::Evaluator"), ("redis", "redis-server")):  # fmt: skip
         if mark in cmdline:
             return role
@@ -93,20 +92,20 @@ def _role(cmdline: str) -> str:
 
 
 def bare_loop(checkpoint: str, env_steps: int, segment_chunks: int) -> dict:
-    from services.rollout.segments import SegmentCollector
+    from services.process import init_process
     from services.train import TrainConfig, Trainer
     from structrl.agent import Agent
     from structrl.envs import ChunkedEnv
+    from structrl.rollout import SegmentCollector
 
-    torch.set_num_threads(1)
+    init_process(torch_threads=1)  # as a rollout worker
     tr = Trainer(TrainConfig(checkpoint=checkpoint))
     agent = Agent.from_checkpoint(checkpoint, tr.exploration).eval()
     col = SegmentCollector(agent, ChunkedEnv(tr.train_env), worker_seed=0)
     col.collect(segment_chunks)  # warm-up
     done, window = 0, Window(tree=False).start()
     while done < env_steps:
-        _, _, steps = col.collect(segment_chunks)
-        done += steps
+        done += col.collect(segment_chunks).env_steps
     return window.stop(done)
 
 

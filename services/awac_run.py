@@ -17,12 +17,9 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import redis
-
-from services.metrics import AWAC_GAUGES, AWACMetrics, serve
+from services.process import init_process
 from services.store import connect
-from services.store.keys import check_name, run_key
-from services.store.retry import Backoff
+from services.store.keys import check_name
 from structrl.checkpoint import is_checkpoint
 
 log = logging.getLogger("structrl.awac")
@@ -75,28 +72,27 @@ def run_awac(cmd: AWACCmd) -> dict:
     from services.learner.awac import AWACLearnerConfig, AWACService
     from structrl.agent import ExplorationSpec
     from structrl.algos.awac import AWACConfig
+    from structrl.learners.awac import AWACUpdateConfig
 
+    init_process(torch_threads=cmd.torch_threads)
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     url = cmd.redis_url or os.environ.get("REDIS_URL")
     if not url:
         raise ValueError("the AWAC learner reads the inference server's Redis: give --redis-url or set REDIS_URL")
-    client = connect(url)
     cfg = AWACLearnerConfig(
         checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), exploration=ExplorationSpec(cmd.method, cmd.sigma),
-        awac=AWACConfig(gamma=cmd.gamma), batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup,
-        publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
-        actor_lr=cmd.actor_lr,
-        critic_lr=cmd.critic_lr, device=cmd.device, torch_threads=cmd.torch_threads, seed=cmd.seed,
+        awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr),
+        batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, publish_every=cmd.publish_every,
+        checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions, device=cmd.device, seed=cmd.seed,
+        metrics_port=cmd.metrics_port,
     )  # fmt: skip
+    # every Redis operation of the service rides out an outage on its own (RedisRetry)
     service = AWACService(
-        cfg, client=client, run_id=cmd.run, replay=cmd.replay or cmd.run, capacity=cmd.replay_capacity
+        cfg, client=connect(url), run_id=cmd.run, replay=cmd.replay or cmd.run, capacity=cmd.replay_capacity
     )
-    metrics = AWACMetrics.create()
-    port = None
-    if cmd.metrics_port is not None:
-        port = serve(metrics.registry, port=cmd.metrics_port)
+    port = service.metrics_port
+    if port is not None:
         cmd.run_dir.mkdir(parents=True, exist_ok=True)
-        client.hset(run_key(cmd.run, "metrics_targets"), "awac-learner", f"127.0.0.1:{port}")
         sd = [{"targets": [f"127.0.0.1:{port}"], "labels": {"job": "structrl-awac", "run": cmd.run}}]
         (cmd.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
     stop = {"flag": False}
@@ -109,47 +105,15 @@ def run_awac(cmd: AWACCmd) -> dict:
     log.info("AWAC learner for run %s (resumed from %s), version %d, metrics on %s", cmd.run,
              service.resumed_from, service.version, port)  # fmt: skip
     t0 = time.monotonic()
-    done = 0
-    backoff = Backoff()
-    while not stop["flag"] and (cmd.max_updates is None or done < cmd.max_updates):
-        if cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s:
-            break
-        try:
-            if service.due_updates() == 0:
-                _record(metrics, service)
-                time.sleep(0.05)
-                continue
-            u0 = time.perf_counter()
-            stats = service.step()
-            backoff.reset()
-        except (redis.RedisError, OSError) as e:  # Redis away: keep the weights, wait, try again
-            log.warning("replay store unreachable (%s); retrying in %.1f s", e, backoff.delay_s)
-            backoff.sleep()
-            continue
-        metrics.update_seconds.observe(time.perf_counter() - u0)
-        metrics.critic_updates.inc()
-        if "loss_actor" in stats:
-            metrics.actor_updates.inc()
-        for k in AWAC_GAUGES:
-            if k in stats:
-                metrics.stats[k].set(stats[k])
-        _record(metrics, service)
-        done += 1
-        if done % cmd.log_every == 0:
-            log.info("updates %d (actor %d) | version %d | online %d demo %d | loss_q %.4f loss_v %.4f | w %.2f",
-                     service.learner.critic_updates, service.learner.actor_updates, service.version,
-                     service.online.size(), service.demo.size(), stats["loss_q"], stats["loss_v"],
-                     stats.get("weight_mean", float("nan")))  # fmt: skip
+
+    def should_stop() -> bool:
+        return stop["flag"] or (cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s)
+
+    service.run(max_updates=cmd.max_updates, should_stop=should_stop, log_every=cmd.log_every)
     path = service.save()  # the checkpoint is local: it does not need Redis
+    sizes = service.replay_sizes()
     summary = {"run": cmd.run, "critic_updates": service.learner.critic_updates,
                "actor_updates": service.learner.actor_updates, "version": service.version, "checkpoint": path,
-               "online": service.online.size(), "demo": service.demo.size()}  # fmt: skip
+               "online": sizes["online"], "demo": sizes["demo"]}  # fmt: skip
     print(json.dumps(summary))
     return summary
-
-
-def _record(metrics: AWACMetrics, service) -> None:
-    metrics.policy_version.set(service.version)
-    for name, buf in (("online", service.online), ("demo", service.demo)):
-        metrics.replay_size.labels(name).set(buf.size())
-        metrics.replay_inserts.labels(name).set(buf.inserts())

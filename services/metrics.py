@@ -193,6 +193,7 @@ class AWACMetrics:
     replay_size: Gauge  # labels: buffer
     replay_inserts: Gauge  # labels: buffer
     update_seconds: Histogram
+    redis_retries: Counter
     stats: dict[str, Gauge]
 
     @classmethod
@@ -210,6 +211,9 @@ class AWACMetrics:
             update_seconds=Histogram(
                 "structrl_awac_update_seconds", "Time of one critic (+ actor) update", buckets=LATENCY_BUCKETS,
                 registry=r,
+            ),
+            redis_retries=Counter(
+                "structrl_awac_redis_retries", "Redis operations retried while Redis was unreachable", registry=r
             ),
             stats={k: Gauge(f"structrl_awac_{k}", f"AWAC diagnostic {k}", registry=r) for k in AWAC_GAUGES},
         )  # fmt: skip

@@ -29,6 +29,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from structrl.backoff import Backoff
 from structrl.client import ChunkTransition, PolicyClient, PolicyServerError, transitions_batch
 
 
@@ -99,8 +100,8 @@ class RobotSim:
 
     # -- the network ------------------------------------------------------------------------
     def _retry(self, fn, *args, what: str = "act", **kwargs):
-        """Call until the server answers; client errors (4xx) are not retried."""
-        delay = 0.1
+        """Call until the server answers (waits 0.1 s doubling to 2 s); client errors (4xx) are not retried."""
+        backoff = Backoff(first_s=0.1, max_s=2.0)
         while True:
             try:
                 return fn(*args, **kwargs)
@@ -110,8 +111,7 @@ class RobotSim:
             except httpx.TransportError:
                 pass
             self.stats[f"{what}_retries"] += 1
-            self.sleep(delay)
-            delay = min(2 * delay, 2.0)
+            backoff.sleep(self.sleep)
 
     def flush(self) -> None:
         """Post every unacknowledged transition (retrying until the server takes them)."""

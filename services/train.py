@@ -22,15 +22,16 @@ from pathlib import Path
 
 import numpy as np
 
-from services.learner.ppo import PPOConfig
-from services.learner.service import LearnerConfig, LearnerService
+from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.presets import TASKS, method
+from services.process import init_process
 from services.rollout.worker import RolloutWorker, WorkerConfig
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
 from services.store.retry import UNREACHABLE, RedisRetry, require_redis
 from structrl.checkpoint import load_checkpoint
 from structrl.envs.maniskill import EnvSpec
+from structrl.learners.ppo import PPOConfig
 
 
 @dataclass(frozen=True)
@@ -103,11 +104,9 @@ class Evaluator:
     """Evaluates a published policy version on fixed seeds (deterministic chunks)."""
 
     def __init__(self, checkpoint: str, exploration, env: EnvSpec, *, redis_url: str, run_id: str, threads: int = 1):
-        import torch
-
         from structrl.agent import Agent
 
-        torch.set_num_threads(threads)
+        init_process(torch_threads=threads)  # the Ray actor's process starts here
         self.agent = Agent.from_checkpoint(checkpoint, exploration).eval()
         self.weights = WeightStore(connect(redis_url), run_id)
         self.redis = RedisRetry("evaluator")
@@ -202,13 +201,13 @@ class Trainer:
             raise RuntimeError("sim_backend='gpu' but the Ray cluster has no GPU")
         train_env = replace(self.train_env, backend="gpu", num_envs=cfg.envs_per_worker) if sim_gpu else self.train_env
         envs = train_env.num_envs
-        learner_cfg = LearnerConfig(
+        learner_cfg = PPOLearnerConfig(
             checkpoint=cfg.checkpoint, run_dir=str(self.run_dir), exploration=self.exploration, ppo=cfg.ppo,
             segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
             keep_versions=cfg.keep_versions, torch_threads=cfg.torch_threads, seed=cfg.seed,
         )  # fmt: skip
         learner = (
-            ray.remote(LearnerService)
+            ray.remote(PPOLearnerService)
             .options(num_cpus=0.5, num_gpus=0.5 * gpu if sim_gpu else gpu)  # one GPU: learner + simulators
             .remote(learner_cfg, redis_url=redis_url, run_id=self.run_id)
         )

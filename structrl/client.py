@@ -14,7 +14,6 @@ batch is ingested once.
 
 from __future__ import annotations
 
-import asyncio
 import json
 import time
 import uuid
@@ -23,9 +22,18 @@ from dataclasses import dataclass, field
 import httpx
 import numpy as np
 
+from structrl.backoff import Backoff
 from structrl.wire import jsonable, packb, unpackb
 
 RETRY_STATUSES = frozenset((502, 503, 504))
+
+
+def _retry_backoff(backoff: float | Backoff, retries: int) -> Backoff:
+    """A fresh schedule for one request's retries: a float is the first wait (> 0), doubled after
+    each retry (uncapped within `retries`); a `Backoff` gives its own first wait and cap."""
+    if isinstance(backoff, Backoff):
+        return Backoff(first_s=backoff.first_s, max_s=backoff.max_s)
+    return Backoff(first_s=backoff, max_s=backoff * 2 ** max(retries - 1, 0))
 
 
 class PolicyServerError(RuntimeError):
@@ -160,12 +168,13 @@ class PolicyClient:
         token: str | None = None,
         timeout: float = 10.0,
         retries: int = 3,
-        backoff: float = 0.1,
+        backoff: float | Backoff = 0.1,
         wire: str = "msgpack",
     ) -> None:
         self._codec = _Codec(url, token=token, wire=wire)
         self.retries = retries
         self.backoff = backoff
+        _retry_backoff(backoff, retries)  # a bad schedule fails here, not at the first retry
         self._http = httpx.Client(timeout=timeout)
 
     def __enter__(self) -> PolicyClient:
@@ -179,6 +188,7 @@ class PolicyClient:
 
     def _request(self, method: str, path: str, body: dict | None = None) -> dict:
         content, headers = self._codec.encode(body) if body is not None else (None, self._codec.headers)
+        backoff = _retry_backoff(self.backoff, self.retries)
         for attempt in range(self.retries + 1):
             try:
                 response = self._http.request(method, self._codec.base + path, content=content, headers=headers)
@@ -187,7 +197,7 @@ class PolicyClient:
             except httpx.TransportError:
                 if attempt == self.retries:
                     raise
-            time.sleep(self.backoff * 2**attempt)
+            backoff.sleep()
         raise AssertionError("unreachable")
 
     def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None) -> ActResult:
@@ -229,13 +239,14 @@ class AsyncPolicyClient:
         token: str | None = None,
         timeout: float = 10.0,
         retries: int = 3,
-        backoff: float = 0.1,
+        backoff: float | Backoff = 0.1,
         wire: str = "msgpack",
         max_connections: int = 100,
     ) -> None:
         self._codec = _Codec(url, token=token, wire=wire)
         self.retries = retries
         self.backoff = backoff
+        _retry_backoff(backoff, retries)  # a bad schedule fails here, not at the first retry
         limits = httpx.Limits(max_connections=max_connections, max_keepalive_connections=max_connections)
         self._http = httpx.AsyncClient(timeout=timeout, limits=limits)
 
@@ -250,6 +261,7 @@ class AsyncPolicyClient:
 
     async def _request(self, method: str, path: str, body: dict | None = None) -> dict:
         content, headers = self._codec.encode(body) if body is not None else (None, self._codec.headers)
+        backoff = _retry_backoff(self.backoff, self.retries)
         for attempt in range(self.retries + 1):
             try:
                 response = await self._http.request(method, self._codec.base + path, content=content, headers=headers)
@@ -258,7 +270,7 @@ class AsyncPolicyClient:
             except httpx.TransportError:
                 if attempt == self.retries:
                     raise
-            await asyncio.sleep(self.backoff * 2**attempt)
+            await backoff.sleep_async()
         raise AssertionError("unreachable")
 
     async def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None):

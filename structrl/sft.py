@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -18,20 +19,17 @@ import torch
 from structrl.checkpoint import (
     CheckpointError,
     PolicyConfig,
-    checkpoint_name,
     find_latest,
     load_checkpoint,
     load_train_state,
     load_weights_strict,
-    mark_latest,
-    optimizer_state_from_files,
-    optimizer_state_to_files,
     save_checkpoint,
 )
 from structrl.data.dataset import load_demos, make_chunk_batch
 from structrl.flow import flow_matching_loss, sample_flow_time
 from structrl.models.base import Observation
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, save_as_latest
 
 
 @dataclass(frozen=True)
@@ -136,31 +134,17 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         state = load_train_state(latest)
         if state is not None:
             tensors, scalars = state
-            optimizer.load_state_dict(
-                optimizer_state_from_files(
-                    {k.removeprefix("opt/"): v for k, v in tensors.items() if k.startswith("opt/")},
-                    scalars["optimizer"],
-                )
-            )
-            generator.set_state(tensors["rng/generator"])
+            restore_optimizer(optimizer, tensors, scalars["optimizer"], "opt/")
+            generator.set_state(tensors[GENERATOR])
         step = ckpt.step
 
     def save(at: int) -> Path:
-        opt_t, opt_s = optimizer_state_to_files(optimizer)
-        tensors = {f"opt/{k}": v for k, v in opt_t.items()}
-        tensors["rng/generator"] = generator.get_state()
-        path = save_checkpoint(
-            cfg.checkpoint_dir / checkpoint_name(at),
-            model=model,
-            policy=policy_cfg,
-            stats=demos.stats,
-            step=at,
-            extra={"sft": _jsonable(asdict(cfg)), "num_demos": len(demos.trajectories), "num_pairs": len(obs)},
-            train_tensors=tensors,
-            train_scalars={"optimizer": opt_s},
-        )
-        mark_latest(path)
-        return path
+        tensors, opt_scalars = optimizer_tensors(optimizer, "opt/")
+        tensors[GENERATOR] = generator.get_state()
+        extra = {"sft": _jsonable(asdict(cfg)), "num_demos": len(demos.trajectories), "num_pairs": len(obs)}
+        write = partial(save_checkpoint, model=model, policy=policy_cfg, stats=demos.stats, step=at, extra=extra,
+                        train_tensors=tensors, train_scalars={"optimizer": opt_scalars})  # fmt: skip
+        return save_as_latest(cfg.checkpoint_dir, at, write)
 
     model.train()
     n = len(obs)

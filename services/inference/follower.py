@@ -3,7 +3,8 @@
 A daemon thread waits for a newer version (pub/sub with polling as the fallback), loads it with
 its checksum verified, and installs it; the engine swaps between batches. If Redis is
 unreachable the server keeps serving its last good weights: the thread records the failure in
-`Health` (which /readyz reports as degraded) and retries with a capped backoff.
+`Health` (which /readyz reports as degraded) and retries with `structrl.backoff.Backoff`
+(0.1 s doubling to `max_backoff_s`; a stop request ends the wait).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 import redis
 
 from services.store import WeightStore, WeightStoreError
+from structrl.backoff import Backoff
 
 log = logging.getLogger("structrl.inference")
 
@@ -94,16 +96,15 @@ class WeightFollower:
         return swapped
 
     def _run(self) -> None:
-        backoff = 0.1
+        backoff = Backoff(first_s=min(0.1, self.max_backoff_s), max_s=self.max_backoff_s)
         while not self._stop.is_set():
             try:
                 self.step(self.poll_s)
-                backoff = 0.1
+                backoff.reset()
             except (redis.RedisError, OSError) as e:
                 self.health.redis_failed(e)
                 log.warning("weight store unreachable (serving version %s): %s", self.current(), e)
-                self._stop.wait(backoff)
-                backoff = min(2 * backoff, self.max_backoff_s)
+                backoff.sleep(self._stop.wait)
             except (WeightStoreError, ValueError) as e:
                 if self.on_error is not None:
                     self.on_error(e)

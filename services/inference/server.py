@@ -26,6 +26,7 @@ from services.inference.engine import PolicyEngine
 from services.inference.follower import Health, WeightFollower
 from services.inference.ingest import TransitionSink
 from services.metrics import InferenceMetrics
+from services.process import init_process
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.keys import check_name
 from structrl.checkpoint import is_checkpoint
@@ -112,9 +113,7 @@ def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
 
 def build_app(cfg: ServeConfig, *, redis_url: str, api_token: str | None = None) -> FastAPI:
     """The app with its engine, replay sink and (for --run) weight follower; nothing started yet."""
-    import torch
-
-    torch.set_num_threads(cfg.torch_threads)
+    init_process(torch_threads=cfg.torch_threads)
     # The event loop and the model thread share the GIL; with Python's default 5 ms switch
     # interval a request waiting to be read or answered can sit behind a forward for that long.
     sys.setswitchinterval(cfg.gil_switch_ms / 1000)

@@ -1,1 +1,2 @@
-"""Learners: the PPO update loop (and later AWAC); the math comes from structrl.algos."""
+"""Learner processes: the PPO and AWAC services (Redis in, weights out) around the library's
+update steps (`structrl.learners`), on one scaffold (`services.learner.scaffold`)."""

@@ -1,196 +1,157 @@
-"""The PPO update on chunk-transition segments (no IO, no Ray): GAE with the current critic,
-then epochs of minibatch updates of the decoder (through the scheme's replayed log-prob), the
-value head and the noise parameters, each with its own learning rate."""
+"""The PPO learner process: rollout queue -> `structrl.learners.ppo.PPOLearner` -> weight store.
+
+`PPOLearnerService` is a plain class; `services.train` runs it as a Ray actor (on a GPU when one
+is present). Each step pops `segments_per_update` fresh segments (`Segment.to_arrays()` as the
+workers pushed them), updates, and publishes the new weights. On start it resumes from the
+newest checkpoint in its run directory, drops segments left in the queue by a learner that is
+gone, and publishes its own weights, numbering versions after the newest one in the weight
+store (`services.learner.scaffold`). While Redis is unreachable it waits (`RedisRetry`): no
+update is made until Redis is back, and a publish whose reply was lost is recognised on its retry.
+"""
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
 
 import numpy as np
-import torch
 
-from services.rollout.segments import SAMPLED_PREFIX
-from structrl.agent import Agent
-from structrl.algos.ppo import PPOLossConfig, RunningMoments, gae, ppo_loss
-from structrl.exploration import Sampled
-from structrl.models.base import Observation
-from structrl.noise import RegularizerWeights, noise_regularizer
+from services.learner.scaffold import LearnerScaffold
+from services.metrics import LearnerMetrics
+from services.process import init_process
+from services.store import RolloutQueue, connect
+from structrl.agent import Agent, ExplorationSpec
+from structrl.learners.ppo import PPOConfig, PPOLearner
+from structrl.segment import Segment
 
 
 @dataclass(frozen=True)
-class PPOConfig:
-    # per chunk step: 0.95 over C = 5 is ~0.99 per env step. With 0.99 per chunk and rollouts
-    # bootstrapped at the time limit, a PushCube critic kept growing (V 9 -> 164 in 60 updates
-    # while episode returns stayed ~16) and the success curve was unstable (docs/RESULTS.md)
-    gamma: float = 0.95
-    lam: float = 0.95
-    clip: float = 0.2
-    # None: an unclipped value loss. Clipping V to old +- 0.2 lets a fresh critic move 0.2 per
-    # update, so with returns of tens of units its advantages stay close to raw returns
-    value_clip: float | None = None
-    normalize_returns: bool = True  # the critic regresses returns scaled by their running moments
-    value_coef: float = 0.5
-    epochs: int = 4
-    minibatch: int = 128
-    # the action-space log-prob is sharp at small sigma (d log p / d x0 ~ 1 / sigma^2): small
-    # actor steps, as in the paper's tables (5e-6 to 2e-5)
-    actor_lr: float = 5e-6
-    value_lr: float = 3e-4
-    noise_lr: float = 1e-4
-    max_grad_norm: float = 1.0
-    critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
-    target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
-    regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
-    use_regularizer: bool = True
+class PPOLearnerConfig:
+    checkpoint: str  # the SFT checkpoint to start from
+    run_dir: str
+    exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    segments_per_update: int = 4
+    max_staleness: int = 1
+    # versions kept in the weight store (older ones are deleted after each publish, except pinned
+    # ones: queued evaluations); None keeps every version (3.4 MB each for the default model)
+    keep_versions: int | None = 50
+    device: str = "auto"
+    torch_threads: int = 1
+    seed: int = 0
+    metrics_port: int | None = 0
 
-    def __post_init__(self) -> None:
-        for name in ("actor_lr", "value_lr", "noise_lr"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"PPOConfig.{name} must be >= 0")
-        if self.epochs < 1 or self.minibatch < 1:
-            raise ValueError("PPOConfig.epochs and minibatch must be >= 1")
+    @property
+    def checkpoint_dir(self) -> Path:
+        return Path(self.run_dir) / "checkpoints"
 
 
-def _stack(segments: list[dict[str, np.ndarray]], key: str) -> torch.Tensor:
-    return torch.from_numpy(np.stack([s[key] for s in segments]))
+class PPOLearnerService:
+    def __init__(self, cfg: PPOLearnerConfig, *, redis_url: str, run_id: str) -> None:
+        init_process(torch_threads=cfg.torch_threads)  # the Ray actor's process starts here
+        self.cfg = cfg
+        self.client = connect(redis_url)
+        self.metrics = LearnerMetrics.create()
+        # the first version is 0: workers start at -1 and take any published version
+        self.scaffold = LearnerScaffold("learner", client=self.client, run_id=run_id, run_dir=cfg.run_dir,
+                                        device=cfg.device, keep_versions=cfg.keep_versions, first_version=0,
+                                        on_retry=self.metrics.redis_retries.inc)  # fmt: skip
+        self.redis = self.scaffold.redis
+        self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
+        agent = Agent.from_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.exploration)
+        self.learner = PPOLearner(agent, cfg.ppo, device=self.scaffold.device, seed=cfg.seed)
+        extra = self.scaffold.restore(self.learner)
+        self.env_steps = int(extra.get("env_steps", 0))
+        self.iteration = int(extra.get("iteration", 0))
+        self.weight_latencies: list[float] = []
+        # segments waiting from before this learner (a restart, a reused run id) were collected
+        # for a learner that is gone, maybe with other settings (segment length): not this one's
+        self.redis(self.queue.clear)
+        # workers act with exactly the learner's weights from the start, also where the store
+        # holds versions this learner did not make (no checkpoint of them to resume from)
+        self.publish()
+        self.metrics_port = self.scaffold.serve_metrics(self.metrics.registry, port=cfg.metrics_port)
 
+    @property
+    def agent(self) -> Agent:
+        return self.learner.agent
 
-class PPOLearner:
-    def __init__(self, agent: Agent, config: PPOConfig, *, device: str | torch.device = "cpu", seed: int = 0) -> None:
-        self.agent = agent.to(device)
-        self.config = config
-        self.device = torch.device(device)
-        self.loss_config = PPOLossConfig(clip=config.clip, value_clip=config.value_clip, value_coef=config.value_coef)
-        self.optimizer = torch.optim.Adam(
-            [
-                {"params": list(agent.model.parameters()), "lr": config.actor_lr, "name": "actor"},
-                {"params": list(agent.value.parameters()), "lr": config.value_lr, "name": "value"},
-                {"params": list(agent.scheme.parameters()), "lr": config.noise_lr, "name": "noise"},
-            ],
-            eps=1e-6,
-            fused=True,  # one kernel over all tensors: 3x faster steps than the per-tensor loop on a CPU
-        )
-        self.generator = torch.Generator().manual_seed(seed)
-        self.updates = 0
-        self.returns = RunningMoments()
+    @property
+    def version(self) -> int:
+        return self.scaffold.version
 
-    def _sampled(self, segments, idx_shape) -> Sampled:
-        fields = {k[len(SAMPLED_PREFIX) :] for k in segments[0] if k.startswith(SAMPLED_PREFIX)}
-        flat = {f: _stack(segments, SAMPLED_PREFIX + f).flatten(0, 1).to(self.device) for f in fields}
-        return Sampled(**flat)
+    @property
+    def resumed_from(self) -> str | None:
+        return self.scaffold.resumed_from
 
-    def _scale(self) -> tuple[float, float]:
-        """(shift, scale) between the value head's output and returns."""
-        if not self.config.normalize_returns or self.returns.count == 0:
-            return 0.0, 1.0
-        return self.returns.mean, self.returns.std
+    def publish(self) -> int:
+        return self.scaffold.publish(self.agent)
 
-    def _values(self, obs: torch.Tensor) -> torch.Tensor:
-        """V(o) in return units."""
-        shift, scale = self._scale()
-        with torch.no_grad():
-            ctx = self.agent.model.encode(Observation(state=obs.to(self.device)))
-            return self.agent.value(self.agent.model.pooled(ctx)) * scale + shift
-
-    def _clip_gradients(self) -> dict[str, torch.Tensor]:
-        """Clip each parameter group's gradient on its own: one global norm lets the critic's
-        large regression gradients shrink the actor's step to nothing."""
-        norms = {}
-        for group in self.optimizer.param_groups:
-            norms[group["name"]] = torch.nn.utils.clip_grad_norm_(group["params"], self.config.max_grad_norm)
-        return norms
-
-    def update(self, segments: list[dict[str, np.ndarray]]) -> dict[str, float]:
-        """One PPO update on N segments of T chunks each; returns averaged diagnostics."""
-        cfg = self.config
-        obs = _stack(segments, "obs").float()  # [N, T+1, S]
-        n, t1, _ = obs.shape
-        t_len = t1 - 1
-        values = self._values(obs.flatten(0, 1)).view(n, t1).cpu()
-        final_values = self._values(_stack(segments, "final_obs").flatten(0, 1)).view(n, t_len).cpu()
-        rewards = _stack(segments, "reward").float()
-        adv, ret = gae(
-            rewards, values, _stack(segments, "done"), gamma=cfg.gamma, lam=cfg.lam,
-            truncated=_stack(segments, "truncated"), bootstrap=final_values,
-        )  # fmt: skip
-        if cfg.normalize_returns:
-            self.returns.update(ret)
-        shift, scale = self._scale()  # the critic's targets and old values in its own units
-        sampled = self._sampled(segments, (n, t_len))
-        flat_obs = obs[:, :-1].flatten(0, 1).to(self.device)
-        flat_adv = adv.flatten().to(self.device)
-        flat_ret = ((ret.flatten() - shift) / scale).to(self.device)
-        old_values = ((values[:, :-1].flatten() - shift) / scale).to(self.device)
-        total = n * t_len
-        actor_on = self.updates >= cfg.critic_warmup_updates
-        sums: dict[str, float] = {}
-        count = 0
-        stop = False
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(total, generator=self.generator)
-            for start in range(0, total, cfg.minibatch):
-                idx = perm[start : start + cfg.minibatch].to(self.device)
-                ctx = self.agent.model.encode(Observation(state=flat_obs[idx]))
-                ev = self.agent.scheme.evaluate(self.agent.model, ctx, sampled.index(idx))
-                v = self.agent.value(self.agent.model.pooled(ctx))
-                out = ppo_loss(ev.log_prob, sampled.log_prob[idx], flat_adv[idx], v, old_values[idx], flat_ret[idx],
-                               self.loss_config, entropy=ev.entropy)  # fmt: skip
-                loss = out["loss"] if actor_on else self.loss_config.value_coef * out["loss_value"]
-                sigma = getattr(self.agent.scheme, "config", None)
-                if actor_on and cfg.use_regularizer and getattr(sigma, "noise", None) == "structured":
-                    reg = noise_regularizer(ev.sigma, sigma.structured.sigma_base, cfg.regularizer)
-                    loss = loss + reg["loss"]
-                    out = {**out, **{k: v for k, v in reg.items() if k != "loss"}}
-                self.optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                norms = self._clip_gradients()
-                self.optimizer.step()
-                out.update({f"grad_norm_{k}": v for k, v in norms.items()})
-                out["sigma_mean"] = ev.sigma.mean()
-                for k, val in out.items():
-                    sums[k] = sums.get(k, 0.0) + float(val.detach())
-                count += 1
-                if actor_on and cfg.target_kl is not None and float(out["approx_kl"]) > cfg.target_kl:
-                    stop = True
-                    break
-            if stop:
-                break
-        self.updates += 1
-        stats = {k: v / count for k, v in sums.items()}
+    def step(self, *, timeout: float = 600.0) -> dict:
+        """Gather `segments_per_update` fresh segments, update, publish; returns statistics."""
+        segments: list[Segment] = []
+        versions: list[int] = []
+        start, outages = time.monotonic(), self.redis.waited_s
+        while len(segments) < self.cfg.segments_per_update:
+            # time spent waiting out a Redis outage does not count as waiting for rollouts
+            if time.monotonic() - start - (self.redis.waited_s - outages) > timeout:
+                raise TimeoutError(f"no rollouts for {timeout:.0f} s (have {len(segments)} segments)")
+            need = self.cfg.segments_per_update - len(segments)
+            pop = partial(self.queue.pop, current_version=self.version, max_items=need, timeout=1.0)
+            for b in self.redis(pop):
+                segments.append(Segment.from_arrays(b.arrays))
+                versions.append(b.version)
+        t0 = time.perf_counter()
+        stats = self.learner.update(segments)
+        dt = time.perf_counter() - t0
+        self.publish()
+        self.iteration += 1
+        steps = sum(s.env_steps for s in segments)
+        self.env_steps += steps
+        self.weight_latencies.extend(x for s in segments for x in s.weight_latency)
+        returns = np.concatenate([np.asarray(s.episodes.returns, np.float32) for s in segments])
+        succ = np.concatenate([np.asarray(s.episodes.successes, bool) for s in segments])
         stats.update(
-            minibatches=count, transitions=total, actor_updated=float(actor_on), early_stop=float(stop),
-            advantage_mean=float(adv.mean()), return_mean=float(ret.mean()), reward_mean=float(rewards.mean()),
-            value_mean=float(values.mean()), return_scale=scale,
+            iteration=self.iteration, version=self.version, env_steps=self.env_steps, batch_env_steps=steps,
+            update_seconds=dt, staleness=float(np.mean([self.version - 1 - v for v in versions])),
+            episodes=len(succ), success_rate=float(succ.mean()) if len(succ) else float("nan"),
+            episode_return=float(returns.mean()) if len(returns) else float("nan"),
+            queue_depth=self.redis(self.queue.depth), stale_dropped=self.redis(self.queue.dropped_stale),
         )  # fmt: skip
-        stats.update(self.sigma_by_group(sampled))
+        self._record(stats, steps, dt)
         return stats
 
-    def sigma_by_group(self, sampled: Sampled) -> dict[str, float]:
-        """Mean rollout noise scale per action group (what the structured head chose)."""
-        groups = self.agent.model.action_groups
-        out = {}
-        for name in ("pos", "rot", "grip"):
-            dims = list(groups.indices(name))
-            if dims:
-                out[f"sigma_{name}"] = float(sampled.sigma[..., dims].mean())
-        return out
+    def _record(self, stats: dict, steps: int, dt: float) -> None:
+        m = self.metrics
+        m.updates.inc()
+        m.policy_version.set(self.version)
+        m.queue_depth.set(stats["queue_depth"])
+        m.stale_dropped.set(stats["stale_dropped"])
+        m.staleness.set(stats["staleness"])
+        m.update_seconds.observe(dt)
+        m.env_steps.inc(steps)
+        if stats["episodes"]:
+            m.success_rate.set(stats["success_rate"])
+        for k, g in m.stats.items():
+            if k in stats:
+                g.set(stats[k])
 
-    # -- state for checkpoints -------------------------------------------------------------
-    def train_state(self) -> tuple[dict[str, torch.Tensor], dict]:
-        from structrl.checkpoint import optimizer_state_to_files
+    def record_eval(self, success: float) -> None:
+        self.metrics.eval_success.set(success)
 
-        tensors, scalars = optimizer_state_to_files(self.optimizer)
-        tensors = {f"opt/{k}": v for k, v in tensors.items()}
-        tensors["rng/generator"] = self.generator.get_state()
-        # copies: the live optimiser state must not be shared with whoever loads this snapshot
-        tensors = {k: v.detach().clone() for k, v in tensors.items()}
-        return tensors, {"optimizer": scalars, "updates": self.updates, "returns": self.returns.state()}
+    def save(self, extra: dict | None = None) -> str:
+        extra = {**(extra or {}), "env_steps": self.env_steps, "iteration": self.iteration, "version": self.version}
+        return self.scaffold.save(self.agent, self.learner, step=self.iteration, extra=extra)
 
-    def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
-        from structrl.checkpoint import load_optimizer_state
+    def state(self) -> dict:
+        lat = np.asarray(self.weight_latencies)
+        return {"version": self.version, "iteration": self.iteration, "env_steps": self.env_steps,
+                "resumed_from": self.resumed_from, "metrics_port": self.metrics_port,
+                "weight_latency_p50": float(np.percentile(lat, 50)) if len(lat) else None,
+                "weight_latency_p95": float(np.percentile(lat, 95)) if len(lat) else None,
+                "weight_latency_count": len(lat)}  # fmt: skip
 
-        opt = {k.removeprefix("opt/"): v for k, v in tensors.items() if k.startswith("opt/")}
-        load_optimizer_state(self.optimizer, opt, scalars["optimizer"])
-        self.generator.set_state(tensors["rng/generator"])
-        self.updates = int(scalars.get("updates", 0))
-        self.returns = RunningMoments(**scalars.get("returns", {}))
+
+__all__ = ["PPOLearnerConfig", "PPOLearnerService"]

@@ -1,1 +1,2 @@
-"""Rollout workers: step ManiSkill with the newest policy weights, push chunk-transition segments."""
+"""Rollout workers: the Ray actors that step ManiSkill with the newest policy weights and push
+segments to the rollout queue (the collection itself is `structrl.rollout`)."""

@@ -1,27 +1,27 @@
 """A rollout worker process: ManiSkill env + the newest policy weights -> the rollout queue.
 
-`RolloutWorker` is a plain class; `services.train` runs it as a Ray actor (restarted by Ray when
-it dies). Each worker owns its env (one ManiSkill CPU process per worker, or a GPU-vectorised
-env), pulls weights whenever a newer version is published, and pushes segments tagged with the
-version that produced them. While Redis is unreachable it waits (`RedisRetry`) with the segment
-in hand and goes on when Redis is back.
+`RolloutWorker` is a plain class around `structrl.rollout.SegmentCollector`; `services.train`
+runs it as a Ray actor (restarted by Ray when it dies). Each worker owns its env (one ManiSkill
+CPU process per worker, or a GPU-vectorised env), pulls weights whenever a newer version is
+published, and pushes each segment (`Segment.to_arrays()`) tagged with the version that
+produced it. While Redis is unreachable it waits (`RedisRetry`) with the segment in hand and
+goes on when Redis is back.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 
-import numpy as np
-import torch
-
 from services.metrics import RolloutMetrics, serve
-from services.rollout.segments import SegmentCollector, with_episode_stats
+from services.process import init_process
 from services.store import RolloutQueue, RunRegistry, WeightStore, connect
 from services.store.keys import run_key
 from services.store.retry import RedisRetry
 from structrl.agent import Agent, ExplorationSpec
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
+from structrl.rollout import SegmentCollector
 
 
 @dataclass(frozen=True)
@@ -37,7 +37,7 @@ class WorkerConfig:
 
 class RolloutWorker:
     def __init__(self, cfg: WorkerConfig, *, redis_url: str, run_id: str, index: int, seed: int) -> None:
-        torch.set_num_threads(cfg.torch_threads)
+        init_process(torch_threads=cfg.torch_threads)  # the Ray actor's process starts here
         self.cfg = cfg
         self.run_id = run_id
         self.name = f"worker-{index}"
@@ -76,17 +76,18 @@ class RolloutWorker:
         """Collect and push one segment; returns its summary."""
         self.sync_weights()
         t0 = time.perf_counter()
-        parts = self.collector.collect_all(self.cfg.segment_chunks)  # one per sub-env
+        segments = self.collector.collect_all(self.cfg.segment_chunks)  # one per sub-env
         dt = time.perf_counter() - t0
         m = self.metrics
         steps = episodes = 0
-        for i, (seg, stats, env_steps) in enumerate(parts):
-            with_episode_stats(seg, stats, env_steps)
-            seg["weight_latency"] = np.asarray(self._latencies if i == 0 else [], np.float64)
-            self.redis(lambda seg=seg: self.queue.push(seg, version=self.version, worker_id=self.name))
-            steps += env_steps
-            episodes += len(stats.returns)
-            m.successes.inc(sum(stats.successes))
+        for i, seg in enumerate(segments):
+            if i == 0:  # the latencies measured since the last push travel once
+                seg = dataclasses.replace(seg, weight_latency=tuple(self._latencies))
+            arrays = seg.to_arrays()
+            self.redis(lambda arrays=arrays: self.queue.push(arrays, version=self.version, worker_id=self.name))
+            steps += seg.env_steps
+            episodes += len(seg.episodes.returns)
+            m.successes.inc(sum(seg.episodes.successes))
             m.segments.inc()
         self._latencies = []
         m.env_steps.inc(steps)
@@ -95,7 +96,7 @@ class RolloutWorker:
         m.steps_per_second.set(steps / dt)
         m.segment_seconds.observe(dt)
         return {"env_steps": steps, "seconds": dt, "version": self.version, "episodes": episodes,
-                "segments": len(parts)}  # fmt: skip
+                "segments": len(segments)}  # fmt: skip
 
     def run(self, max_segments: int | None = None) -> int:
         """Collect until the run is no longer 'running' (or max_segments); returns segments pushed."""

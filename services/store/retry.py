@@ -1,4 +1,4 @@
-"""Riding out a Redis outage: capped exponential backoff, and a retrying caller built on it.
+"""Riding out a Redis outage: a retrying caller on the capped exponential `Backoff`.
 
 The training services keep their state (model, optimiser, the segment in hand) in memory and
 Redis holds only what they exchange, so an outage is waited out rather than fatal: each Redis
@@ -22,32 +22,14 @@ from urllib.parse import urlsplit, urlunsplit
 import redis
 import redis.exceptions
 
+from structrl.backoff import Backoff
+
 T = TypeVar("T")
 
 # what "Redis is unreachable" looks like through redis-py (it wraps socket errors in these)
 UNREACHABLE = (redis.ConnectionError, redis.TimeoutError)
 # ConnectionError subclasses that a retry cannot cure (a rotated password, a revoked ACL)
 _REFUSED = (redis.exceptions.AuthenticationError, redis.exceptions.AuthorizationError)
-
-
-class Backoff:
-    """Delays of first_s, 2 first_s, ... capped at max_s; `reset()` after a success."""
-
-    def __init__(self, first_s: float = 0.1, max_s: float = 5.0) -> None:
-        if not 0 < first_s <= max_s:
-            raise ValueError(f"need 0 < first_s <= max_s, got {first_s} and {max_s}")
-        self.first_s, self.max_s = first_s, max_s
-        self.delay_s = first_s
-
-    def reset(self) -> None:
-        self.delay_s = self.first_s
-
-    def sleep(self) -> float:
-        """Sleep the current delay, double the next one; returns the seconds slept."""
-        slept = self.delay_s
-        time.sleep(slept)
-        self.delay_s = min(2 * self.delay_s, self.max_s)
-        return slept
 
 
 class RedisRetry:

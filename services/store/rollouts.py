@@ -1,5 +1,9 @@
 """On-policy rollout queue: workers push version-tagged batches, the learner pops fresh ones.
 
+A batch is named numpy arrays packed with `pack_arrays` (msgpack with raw buffers, never
+pickled); the PPO run's batches are segments, `structrl.segment.Segment.to_arrays()` on the
+worker and `Segment.from_arrays()` in the learner. The queue itself checks only the tags.
+
 A Redis list per run (`structrl:run:R:rollouts:queue`): RPUSH by workers, BLPOP/LPOP by the learner,
 so batches are consumed in arrival order and each is delivered once. A batch collected by a
 policy older than `current_version - max_staleness` is dropped on pop and counted, so on-policy
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +39,7 @@ _RESERVED = (VERSION, WORKER_ID, PUSHED_AT)
 
 @dataclass
 class RolloutBatch:
-    """One pushed batch: its arrays (leading axis = transitions), the collecting policy version,
+    """One pushed batch: its named arrays (a segment's, say), the collecting policy version,
     the worker that sent it, and any extra meta (including `pushed_at`, a Unix time)."""
 
     arrays: dict[str, np.ndarray]
@@ -56,7 +61,7 @@ class RolloutQueue:
         self._stale = run_key(run_id, "rollouts", "dropped_stale")
         self._malformed = run_key(run_id, "rollouts", "dropped_malformed")
 
-    def push(self, batch: dict[str, np.ndarray], *, version: int, worker_id: str, meta: dict | None = None) -> None:
+    def push(self, batch: Mapping[str, np.ndarray], *, version: int, worker_id: str, meta: dict | None = None) -> None:
         """Append `batch` collected by policy `version` on `worker_id`."""
         if not batch:
             raise ValueError("batch must hold at least one array")

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from services.learner.awac import AWACLearner, AWACLearnerConfig, AWACService, t1_agent
+from services.learner.awac import AWACLearnerConfig, AWACService
 from services.store import ReplayBuffer, WeightStore
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import PolicyConfig, save_checkpoint
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import CONTROL_MODE_GROUPS
+from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 S, C, D = 10, 5, 7
@@ -41,22 +42,25 @@ def _transitions(rng, n: int) -> dict[str, np.ndarray]:
     }  # fmt: skip
 
 
+UPDATE = AWACUpdateConfig(critic_hidden=64)
+
+
 def _cfg(tmp_path, checkpoint, **kw) -> AWACLearnerConfig:
     base = dict(checkpoint=checkpoint, run_dir=str(tmp_path), batch_size=64, critic_warmup=5, publish_every=5,
-                checkpoint_every=10, min_transitions=16, critic_hidden=64)  # fmt: skip
+                checkpoint_every=10, min_transitions=16, awac=UPDATE, metrics_port=None)  # fmt: skip
     return AWACLearnerConfig(**{**base, **kw})
 
 
 def test_awac_needs_t1_decoding(checkpoint, tmp_path):
     with pytest.raises(ValueError, match="T = 1"):
-        AWACLearner(Agent.from_checkpoint(checkpoint), _cfg(tmp_path, checkpoint))
+        AWACLearner(Agent.from_checkpoint(checkpoint), UPDATE)
     assert t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)).policy.denoise_steps == 1
 
 
 def test_the_critic_fits_and_the_actor_moves_toward_high_advantage_chunks(checkpoint, tmp_path):
     rng = np.random.default_rng(0)
     batch = _transitions(rng, 256)
-    learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), UPDATE)
     before = {k: v.clone() for k, v in learner.agent.model.state_dict().items()}
     first = learner.update(batch, actor=False)
     for _ in range(150):
@@ -71,11 +75,11 @@ def test_the_critic_fits_and_the_actor_moves_toward_high_advantage_chunks(checkp
 def test_training_state_round_trips_to_bit_identical_updates(checkpoint, tmp_path):
     rng = np.random.default_rng(1)
     batches = [_transitions(rng, 64) for _ in range(3)]
-    a = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    a = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), UPDATE)
     for b in batches[:2]:
         a.update(b, actor=True)
     tensors, scalars = a.train_state()
-    b_learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), _cfg(tmp_path, checkpoint))
+    b_learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), UPDATE)
     b_learner.agent.load_tensors(a.agent.tensors())
     b_learner.load_train_state(tensors, scalars)
     out_a, out_b = a.update(batches[2], actor=True), b_learner.update(batches[2], actor=True)

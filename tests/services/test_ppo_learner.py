@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
-from services.learner.ppo import PPOConfig, PPOLearner
-from services.rollout.segments import SegmentCollector
 from structrl.agent import Agent, ExplorationSpec
 from structrl.algos.ppo import RunningMoments
 from structrl.envs import ChunkedEnv, EnvSpec
+from structrl.learners.ppo import PPOConfig, PPOLearner
+from structrl.rollout import SegmentCollector
 
 
 def test_running_moments_match_numpy_over_the_concatenated_stream():
@@ -31,7 +33,7 @@ def test_running_moments_match_numpy_over_the_concatenated_stream():
 def segments(sft_checkpoint):
     agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=3)
-    return [collector.collect(8)[0] for _ in range(2)]
+    return [collector.collect(8) for _ in range(2)]
 
 
 def _learner(ckpt, **kw) -> PPOLearner:
@@ -41,7 +43,7 @@ def _learner(ckpt, **kw) -> PPOLearner:
 
 
 def _scaled(segments, k):
-    return [{**s, "reward": s["reward"] * k} for s in segments]
+    return [dataclasses.replace(s, reward=s.reward * k) for s in segments]
 
 
 def test_the_actor_step_does_not_depend_on_the_reward_scale(sft_checkpoint, segments):
@@ -82,7 +84,7 @@ def test_the_critic_regresses_returns_in_units_of_their_running_moments(sft_chec
     for _ in range(30):
         stats = learner.update(big)
     assert all(torch.equal(p, b) for p, b in zip(learner.agent.model.parameters(), before, strict=True))  # critic only
-    obs = torch.from_numpy(np.stack([s["obs"][:-1] for s in big])).flatten(0, 1)
+    obs = torch.from_numpy(np.stack([s.obs[:-1] for s in big])).flatten(0, 1)
     values = learner._values(obs)
     ret_std = learner.returns.std
     assert stats["loss_value"] < 0.5 * first["loss_value"]

@@ -12,15 +12,15 @@ import time
 import pytest
 import torch
 
-from services.learner.ppo import PPOConfig
-from services.learner.service import LearnerConfig, LearnerService
-from services.rollout.segments import SegmentCollector, with_episode_stats
+from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
-from services.store.retry import Backoff
 from services.train import TrainConfig, Trainer, train
 from structrl.agent import Agent, ExplorationSpec
+from structrl.backoff import Backoff
 from structrl.envs import ChunkedEnv, EnvSpec
+from structrl.learners.ppo import PPOConfig
+from structrl.rollout import SegmentCollector
 
 
 @pytest.fixture(scope="module")
@@ -173,8 +173,8 @@ def _scrape_all(targets_file) -> dict[str, dict[str, float]]:
 
 def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_url):
     client = connect(redis_url)
-    learner = LearnerService(
-        LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "stale"), segments_per_update=2,
+    learner = PPOLearnerService(
+        PPOLearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "stale"), segments_per_update=2,
                       max_staleness=1, ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8),
                       metrics_port=None),
         redis_url=redis_url, run_id="stale",
@@ -184,8 +184,7 @@ def test_stale_segments_are_dropped_and_counted(tmp_path, sft_checkpoint, redis_
     queue = RolloutQueue(client, "stale", max_staleness=1)
 
     def push(version):
-        seg = with_episode_stats(*collector.collect(4))
-        queue.push(seg, version=version, worker_id="w")
+        queue.push(collector.collect(4).to_arrays(), version=version, worker_id="w")
 
     for _ in range(2):
         push(0)
@@ -207,13 +206,10 @@ def test_the_learner_waits_out_an_outage_longer_than_its_rollout_timeout(tmp_pat
     port, data = free_port(), tmp_path / "redis"
     agent = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
-    segments = []
-    for _ in range(2):
-        seg = with_episode_stats(*collector.collect(4))
-        segments.append(seg)
+    segments = [collector.collect(4).to_arrays() for _ in range(2)]
     with local_redis_server(port=port, data_dir=data, persistent=True) as url:
-        learner = LearnerService(
-            LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "run"), segments_per_update=2,
+        learner = PPOLearnerService(
+            PPOLearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "run"), segments_per_update=2,
                           ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8), metrics_port=None),
             redis_url=url, run_id="wait",
         )  # fmt: skip
@@ -251,15 +247,14 @@ def test_a_starting_learner_drops_the_segments_left_from_before_it(tmp_path, sft
     collector = SegmentCollector(agent, ChunkedEnv(EnvSpec(task="PushCube-v1", max_episode_steps=20)), worker_seed=0)
 
     def push(chunks, version):
-        seg = with_episode_stats(*collector.collect(chunks))
-        queue.push(seg, version=version, worker_id="w")
+        queue.push(collector.collect(chunks).to_arrays(), version=version, worker_id="w")
 
     push(3, 5)
     other = Agent.from_checkpoint(sft_checkpoint, ExplorationSpec())
     torch.nn.init.normal_(next(other.model.parameters()))
     WeightStore(connect(redis_url), "left").publish(other.tensors(), config=other.config_dict(), version=5)
-    learner = LearnerService(
-        LearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "left"), segments_per_update=2,
+    learner = PPOLearnerService(
+        PPOLearnerConfig(checkpoint=sft_checkpoint, run_dir=str(tmp_path / "left"), segments_per_update=2,
                       ppo=PPOConfig(critic_warmup_updates=0, epochs=1, minibatch=8), metrics_port=None),
         redis_url=redis_url, run_id="left",
     )  # fmt: skip

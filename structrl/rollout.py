@@ -1,42 +1,19 @@
-"""Collect chunk-transition segments from a ChunkedEnv with an Agent (no IO, no Ray).
+"""Collect `Segment`s from a ChunkedEnv with an Agent (no IO, no Ray).
 
-A segment is T consecutive chunk steps of one sub-env, as numpy arrays:
-  obs [T+1, S]       normalised state at each chunk start, plus the one after the last chunk
-  reward, done, truncated, success [T]
-  final_obs [T, S]   the normalised observation that ended an episode (bootstrap on truncation)
-  sampled.<field>    the exploration record (action, latent, log_prob, ...) per chunk
-Episodes continue across segments; the collector keeps the env between calls. A worker with N
-GPU-vectorised sub-envs produces N segments per call, batched through one policy forward.
+A segment is T consecutive chunk steps of one sub-env (`structrl.segment`). Episodes continue
+across segments; the collector keeps the env between calls. A worker with N GPU-vectorised
+sub-envs gets N segments per call, batched through one policy forward.
 """
 
 from __future__ import annotations
-
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from structrl.agent import Agent
 from structrl.envs.maniskill import ChunkedEnv, episode_seeds
-
-SAMPLED_PREFIX = "sampled."
-
-
-@dataclass
-class EpisodeStats:
-    returns: list[float] = field(default_factory=list)
-    successes: list[bool] = field(default_factory=list)
-    lengths: list[int] = field(default_factory=list)
-
-
-def with_episode_stats(seg: dict[str, np.ndarray], stats: EpisodeStats, env_steps: int) -> dict[str, np.ndarray]:
-    """`seg` with what the learner reads beside the transitions: the env steps it took and the
-    episodes that ended in it (returns, successes, lengths). Returns `seg`, filled in place."""
-    seg["env_steps"] = np.asarray(env_steps, np.int64)
-    seg["ep_return"] = np.asarray(stats.returns, np.float32)
-    seg["ep_success"] = np.asarray(stats.successes, bool)
-    seg["ep_length"] = np.asarray(stats.lengths, np.int64)
-    return seg
+from structrl.exploration import Sampled
+from structrl.segment import EpisodeStats, Segment
 
 
 class SegmentCollector:
@@ -65,20 +42,20 @@ class SegmentCollector:
     def _seed(self, i: int) -> int:
         return episode_seeds(self.worker_seed, int(self.episodes[i]), self.num_envs)[i]
 
-    def collect(self, chunks: int) -> tuple[dict[str, np.ndarray], EpisodeStats, int]:
-        """One env's segment: (segment arrays, finished-episode statistics, env steps executed)."""
+    def collect(self, chunks: int) -> Segment:
+        """The next segment of `chunks` chunk steps of a one-env collector."""
         if self.num_envs != 1:
             raise ValueError(f"collect() is for one env; this collector steps {self.num_envs}: use collect_all()")
         return self.collect_all(chunks)[0]
 
-    def collect_all(self, chunks: int) -> list[tuple[dict[str, np.ndarray], EpisodeStats, int]]:
-        """Per sub-env: its segment, the episodes it finished and the env steps it executed."""
-        stats = [EpisodeStats() for _ in range(self.num_envs)]
-        norm = self.agent.stats.normalize_obs
+    def collect_all(self, chunks: int) -> list[Segment]:
+        """The next segment of `chunks` chunk steps of every sub-env, in sub-env order."""
         n = self.num_envs
+        stats = [EpisodeStats() for _ in range(n)]
+        norm = self.agent.stats.normalize_obs
         obs_list, rewards, dones, truncs, succs, finals = [], [], [], [], [], []
         sampled_parts: dict[str, list[np.ndarray]] = {}
-        env_steps = np.zeros(self.num_envs, np.int64)
+        env_steps = np.zeros(n, np.int64)
         for _ in range(chunks):
             obs_list.append(norm(self._obs["state"]))
             chunk, sampled = self.agent.act(self._obs, generator=self.generator)
@@ -109,13 +86,17 @@ class SegmentCollector:
             self._obs = next_obs
         obs_list.append(norm(self._obs["state"]))
         obs = np.stack(obs_list, axis=1).astype(np.float32)  # [N, T+1, S]
-        columns = {
-            "final_obs": np.stack(finals, axis=1).astype(np.float32),
-            "reward": np.stack(rewards, axis=1),
-            "done": np.stack(dones, axis=1),
-            "truncated": np.stack(truncs, axis=1),
-            "success": np.stack(succs, axis=1),
-            **{SAMPLED_PREFIX + k: np.stack(v, axis=1) for k, v in sampled_parts.items()},
-        }
-        segs = [{"obs": obs[i], **{k: v[i] for k, v in columns.items()}} for i in range(n)]
-        return [(segs[i], stats[i], int(env_steps[i])) for i in range(n)]
+        final_obs = np.stack(finals, axis=1).astype(np.float32)
+        reward, done = np.stack(rewards, axis=1), np.stack(dones, axis=1)
+        truncated, success = np.stack(truncs, axis=1), np.stack(succs, axis=1)
+        sampled_all = {k: np.stack(v, axis=1) for k, v in sampled_parts.items()}  # [N, T, ...]
+        segments = []
+        for i in range(n):
+            sampled = Sampled(**{k: torch.from_numpy(v[i]) for k, v in sampled_all.items()})
+            segments.append(Segment(obs=obs[i], final_obs=final_obs[i], reward=reward[i], done=done[i],
+                                    truncated=truncated[i], success=success[i], sampled=sampled, episodes=stats[i],
+                                    env_steps=int(env_steps[i])))  # fmt: skip
+        return segments
+
+
+__all__ = ["SegmentCollector"]

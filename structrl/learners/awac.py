@@ -1,0 +1,177 @@
+"""The AWAC update on chunk transitions from a replay (no IO, no Redis): see `structrl.algos.awac`
+for the losses.
+
+`AWACLearner.update(batch, actor=...)` makes one critic update (twin Q to the chunk-level target,
+V to the expectile of the target Q, Polyak-averaged targets) and, when `actor`, one actor update
+on the same minibatch: the log-prob of the stored chunk under the current policy, decoded in one
+Euler step (T = 1) from the stored latent x1, weighted by exp(A / beta). A minibatch is the
+replay's numpy columns (obs_state, next_obs_state, action in env units, rewards [B, C], steps,
+done, latent, has_latent). `train_state()` / `load_train_state()` carry the critic, its target,
+both optimisers and the generator through a checkpoint, so a restored learner takes the same
+next step to the bit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from structrl.agent import Agent, ExplorationSpec
+from structrl.algos.awac import AWACConfig, ChunkCritic, actor_loss, critic_losses, make_target, polyak_update, q_target
+from structrl.checkpoint import load_checkpoint
+from structrl.exploration import Sampled
+from structrl.models.base import Observation
+from structrl.train_state import (
+    GENERATOR,
+    module_tensors,
+    optimizer_tensors,
+    restore_module,
+    restore_optimizer,
+    snapshot,
+)
+
+
+@dataclass(frozen=True)
+class AWACUpdateConfig:
+    """The AWAC update's settings: the losses, the learning rates, the gradient clip, the critic's width."""
+
+    loss: AWACConfig = field(default_factory=AWACConfig)
+    actor_lr: float = 3e-5
+    critic_lr: float = 3e-4
+    grad_clip: float = 1.0
+    critic_hidden: int = 256
+
+    def __post_init__(self) -> None:
+        if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.grad_clip > 0 and self.critic_hidden >= 1):
+            raise ValueError("need actor_lr, critic_lr >= 0, grad_clip > 0 and critic_hidden >= 1")
+
+
+def t1_agent(checkpoint: str, exploration: ExplorationSpec) -> Agent:
+    """The checkpoint's policy decoded in one Euler step (the stored latent is then x1)."""
+    ckpt = load_checkpoint(checkpoint)
+    ckpt.policy = dataclasses.replace(ckpt.policy, denoise_steps=1)
+    return Agent.from_checkpoint(ckpt, exploration)
+
+
+class AWACLearner:
+    """Critic and actor updates on numpy minibatches from the replay (the process-free part)."""
+
+    def __init__(
+        self, agent: Agent, cfg: AWACUpdateConfig, *, device: str | torch.device = "cpu", seed: int = 0
+    ) -> None:
+        if agent.model.config.use_rgb:
+            raise ValueError("the AWAC learner reads state observations; this policy reads images")
+        if agent.policy.denoise_steps != 1:
+            raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.agent = agent.to(self.device)
+        model = agent.model
+        self.critic = ChunkCritic(model.context_dim, agent.stats.obs_dim, model.action_dim,
+                                  hidden=cfg.critic_hidden).to(self.device)  # fmt: skip
+        self.target = make_target(self.critic)
+        actor_params = list(agent.model.parameters()) + list(agent.scheme.parameters())
+        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, fused=True)  # as in PPOLearner
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.critic_updates = 0
+        self.actor_updates = 0
+
+    # -- batches ----------------------------------------------------------------------------
+    def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        stats = self.agent.stats
+        t = lambda x, dtype=torch.float32: torch.as_tensor(x, dtype=dtype, device=self.device)  # noqa: E731
+        latent = t(batch["latent"])
+        # a transition without a latent (a human chunk sent on its own) gets a fresh x1
+        missing = ~torch.as_tensor(batch["has_latent"], device=self.device)
+        if missing.any():
+            fresh = torch.randn(latent.shape, generator=self.generator).to(self.device)
+            latent = torch.where(missing[:, None, None], fresh, latent)
+        return {
+            "state": t(stats.normalize_obs(batch["obs_state"])),
+            "next_state": t(stats.normalize_obs(batch["next_obs_state"])),
+            "action": t(stats.normalize_action(batch["action"])),  # executed chunk, policy space
+            "rewards": t(batch["rewards"]),
+            "steps": t(batch["steps"], torch.long),
+            "terminal": t(batch["done"], torch.bool),
+            "latent": latent,
+        }
+
+    def _features(self, state: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():  # cached observation features: the critic never trains the encoder
+            return self.agent.model.pooled(self.agent.model.encode(Observation(state=state)))
+
+    # -- updates ----------------------------------------------------------------------------
+    def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
+        """One critic update and, when `actor`, one actor update on the same minibatch."""
+        b = self._tensors(batch)
+        cfg = self.cfg.loss
+        feat, feat_next = self._features(b["state"]), self._features(b["next_state"])
+        with torch.no_grad():
+            v_next = self.target.v(feat_next, b["next_state"])
+            y = q_target(b["rewards"], b["steps"], b["terminal"], v_next, cfg.gamma)
+            tq1, tq2 = self.target.q(feat, b["state"], b["action"])
+            q_min = torch.minimum(tq1, tq2)
+        q1, q2 = self.critic.q(feat, b["state"], b["action"])
+        v = self.critic.v(feat, b["state"])
+        terms = critic_losses(q1, q2, v, q_min, y, cfg)
+        self.critic_opt.zero_grad(set_to_none=True)
+        (terms.loss_q + terms.loss_v).backward()
+        critic_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip)
+        self.critic_opt.step()
+        polyak_update(self.target, self.critic, cfg.tau_target)
+        self.critic_updates += 1
+        out = {"loss_q": terms.loss_q.detach().item(), "loss_v": terms.loss_v.detach().item(),
+               "critic_grad_norm": float(critic_norm),
+               **{k: float(v) for k, v in terms.diagnostics.items()}}  # fmt: skip
+        if actor:
+            out.update(self._actor_step(b, q_min - v.detach()))
+        return out
+
+    def _actor_step(self, b: dict[str, torch.Tensor], advantage: torch.Tensor) -> dict[str, float]:
+        agent = self.agent
+        ctx = agent.model.encode(Observation(state=b["state"]))
+        n = b["action"].shape[0]
+        zeros = torch.zeros(n, device=self.device)
+        stored = Sampled(action=b["action"], clean=b["action"], latent=b["latent"],
+                         latent_index=torch.zeros(n, dtype=torch.long, device=self.device), log_prob=zeros,
+                         sigma=torch.zeros_like(b["action"]))  # fmt: skip
+        ev = agent.scheme.evaluate(agent.model, ctx, stored)
+        terms = actor_loss(ev.log_prob, advantage, self.cfg.loss)
+        self.actor_opt.zero_grad(set_to_none=True)
+        terms.loss.backward()
+        params = [p for g in self.actor_opt.param_groups for p in g["params"]]
+        actor_norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        self.actor_opt.step()
+        self.actor_updates += 1
+        out = {"loss_actor": terms.loss.detach().item(), "actor_grad_norm": float(actor_norm),
+               "sigma_mean": float(ev.sigma.detach().mean())}  # fmt: skip
+        return out | {k: float(v) for k, v in terms.diagnostics.items()}
+
+    # -- state ------------------------------------------------------------------------------
+    def train_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """(tensors, JSON scalars) to resume from: critic, targets, both optimisers, generator, counters."""
+        tensors: dict[str, torch.Tensor] = {}
+        scalars: dict = {"critic_updates": self.critic_updates, "actor_updates": self.actor_updates}
+        for name, module in (("critic", self.critic), ("target", self.target)):
+            tensors.update(module_tensors(module, f"{name}/"))
+        for name, opt in (("actor_opt", self.actor_opt), ("critic_opt", self.critic_opt)):
+            opt_tensors, scalars[name] = optimizer_tensors(opt, f"{name}/")
+            tensors.update(opt_tensors)
+        tensors[GENERATOR] = self.generator.get_state()
+        return snapshot(tensors), scalars
+
+    def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+        restore_module(self.critic, tensors, "critic/")
+        restore_module(self.target, tensors, "target/")
+        restore_optimizer(self.actor_opt, tensors, scalars["actor_opt"], "actor_opt/")
+        restore_optimizer(self.critic_opt, tensors, scalars["critic_opt"], "critic_opt/")
+        self.generator.set_state(tensors[GENERATOR])
+        self.critic_updates = int(scalars["critic_updates"])
+        self.actor_updates = int(scalars["actor_updates"])
+
+
+__all__ = ["AWACLearner", "AWACUpdateConfig", "t1_agent"]

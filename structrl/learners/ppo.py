@@ -1,0 +1,191 @@
+"""The PPO update on chunk-transition segments (no IO, no Ray).
+
+`PPOLearner.update(segments)` stacks N segments (`structrl.segment.SegmentBatch`), computes GAE
+with the current critic (bootstrapping truncated episodes from their final observation), then
+runs epochs of minibatch updates of the decoder (through the exploration scheme's replayed
+log-prob), the value head and the noise parameters, each with its own learning rate and its own
+gradient clip. `train_state()` / `load_train_state()` carry the optimiser, the minibatch
+generator and the return moments through a checkpoint, so a restored learner takes the same
+next step to the bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from structrl.agent import Agent
+from structrl.algos.ppo import PPOLossConfig, RunningMoments, gae, ppo_loss
+from structrl.exploration import Sampled
+from structrl.models.base import Observation
+from structrl.noise import RegularizerWeights, noise_regularizer
+from structrl.segment import Segment, SegmentBatch
+from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, snapshot
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    # per chunk step: 0.95 over C = 5 is ~0.99 per env step. With 0.99 per chunk and rollouts
+    # bootstrapped at the time limit, a PushCube critic kept growing (V 9 -> 164 in 60 updates
+    # while episode returns stayed ~16) and the success curve was unstable (docs/RESULTS.md)
+    gamma: float = 0.95
+    lam: float = 0.95
+    clip: float = 0.2
+    # None: an unclipped value loss. Clipping V to old +- 0.2 lets a fresh critic move 0.2 per
+    # update, so with returns of tens of units its advantages stay close to raw returns
+    value_clip: float | None = None
+    normalize_returns: bool = True  # the critic regresses returns scaled by their running moments
+    value_coef: float = 0.5
+    epochs: int = 4
+    minibatch: int = 128
+    # the action-space log-prob is sharp at small sigma (d log p / d x0 ~ 1 / sigma^2): small
+    # actor steps, as in the paper's tables (5e-6 to 2e-5)
+    actor_lr: float = 5e-6
+    value_lr: float = 3e-4
+    noise_lr: float = 1e-4
+    max_grad_norm: float = 1.0
+    critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
+    target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
+    regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
+    use_regularizer: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("actor_lr", "value_lr", "noise_lr"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"PPOConfig.{name} must be >= 0")
+        if self.epochs < 1 or self.minibatch < 1:
+            raise ValueError("PPOConfig.epochs and minibatch must be >= 1")
+
+
+class PPOLearner:
+    def __init__(self, agent: Agent, config: PPOConfig, *, device: str | torch.device = "cpu", seed: int = 0) -> None:
+        self.agent = agent.to(device)
+        self.config = config
+        self.device = torch.device(device)
+        self.loss_config = PPOLossConfig(clip=config.clip, value_clip=config.value_clip, value_coef=config.value_coef)
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": list(agent.model.parameters()), "lr": config.actor_lr, "name": "actor"},
+                {"params": list(agent.value.parameters()), "lr": config.value_lr, "name": "value"},
+                {"params": list(agent.scheme.parameters()), "lr": config.noise_lr, "name": "noise"},
+            ],
+            eps=1e-6,
+            fused=True,  # one kernel over all tensors: 3x faster steps than the per-tensor loop on a CPU
+        )
+        self.generator = torch.Generator().manual_seed(seed)
+        self.updates = 0
+        self.returns = RunningMoments()
+
+    def _scale(self) -> tuple[float, float]:
+        """(shift, scale) between the value head's output and returns."""
+        if not self.config.normalize_returns or self.returns.count == 0:
+            return 0.0, 1.0
+        return self.returns.mean, self.returns.std
+
+    def _values(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(o) in return units."""
+        shift, scale = self._scale()
+        with torch.no_grad():
+            ctx = self.agent.model.encode(Observation(state=obs.to(self.device)))
+            return self.agent.value(self.agent.model.pooled(ctx)) * scale + shift
+
+    def _clip_gradients(self) -> dict[str, torch.Tensor]:
+        """Clip each parameter group's gradient on its own: one global norm lets the critic's
+        large regression gradients shrink the actor's step to nothing."""
+        norms = {}
+        for group in self.optimizer.param_groups:
+            norms[group["name"]] = torch.nn.utils.clip_grad_norm_(group["params"], self.config.max_grad_norm)
+        return norms
+
+    def update(self, segments: list[Segment]) -> dict[str, float]:
+        """One PPO update on N segments of T chunks each; returns averaged diagnostics."""
+        cfg = self.config
+        batch = SegmentBatch.stack(segments, device=self.device)
+        obs = batch.obs  # [N, T+1, S]
+        n, t1, _ = obs.shape
+        t_len = t1 - 1
+        values = self._values(obs.flatten(0, 1)).view(n, t1).cpu()
+        final_values = self._values(batch.final_obs.flatten(0, 1)).view(n, t_len).cpu()
+        rewards = batch.reward
+        adv, ret = gae(
+            rewards, values, batch.done, gamma=cfg.gamma, lam=cfg.lam, truncated=batch.truncated,
+            bootstrap=final_values,
+        )  # fmt: skip
+        if cfg.normalize_returns:
+            self.returns.update(ret)
+        shift, scale = self._scale()  # the critic's targets and old values in its own units
+        sampled = batch.sampled
+        flat_obs = obs[:, :-1].flatten(0, 1).to(self.device)
+        flat_adv = adv.flatten().to(self.device)
+        flat_ret = ((ret.flatten() - shift) / scale).to(self.device)
+        old_values = ((values[:, :-1].flatten() - shift) / scale).to(self.device)
+        total = n * t_len
+        actor_on = self.updates >= cfg.critic_warmup_updates
+        sums: dict[str, float] = {}
+        count = 0
+        stop = False
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total, generator=self.generator)
+            for start in range(0, total, cfg.minibatch):
+                idx = perm[start : start + cfg.minibatch].to(self.device)
+                ctx = self.agent.model.encode(Observation(state=flat_obs[idx]))
+                ev = self.agent.scheme.evaluate(self.agent.model, ctx, sampled.index(idx))
+                v = self.agent.value(self.agent.model.pooled(ctx))
+                out = ppo_loss(ev.log_prob, sampled.log_prob[idx], flat_adv[idx], v, old_values[idx], flat_ret[idx],
+                               self.loss_config, entropy=ev.entropy)  # fmt: skip
+                loss = out["loss"] if actor_on else self.loss_config.value_coef * out["loss_value"]
+                sigma = getattr(self.agent.scheme, "config", None)
+                if actor_on and cfg.use_regularizer and getattr(sigma, "noise", None) == "structured":
+                    reg = noise_regularizer(ev.sigma, sigma.structured.sigma_base, cfg.regularizer)
+                    loss = loss + reg["loss"]
+                    out = {**out, **{k: v for k, v in reg.items() if k != "loss"}}
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                norms = self._clip_gradients()
+                self.optimizer.step()
+                out.update({f"grad_norm_{k}": v for k, v in norms.items()})
+                out["sigma_mean"] = ev.sigma.mean()
+                for k, val in out.items():
+                    sums[k] = sums.get(k, 0.0) + float(val.detach())
+                count += 1
+                if actor_on and cfg.target_kl is not None and float(out["approx_kl"]) > cfg.target_kl:
+                    stop = True
+                    break
+            if stop:
+                break
+        self.updates += 1
+        stats = {k: v / count for k, v in sums.items()}
+        stats.update(
+            minibatches=count, transitions=total, actor_updated=float(actor_on), early_stop=float(stop),
+            advantage_mean=float(adv.mean()), return_mean=float(ret.mean()), reward_mean=float(rewards.mean()),
+            value_mean=float(values.mean()), return_scale=scale,
+        )  # fmt: skip
+        stats.update(self.sigma_by_group(sampled))
+        return stats
+
+    def sigma_by_group(self, sampled: Sampled) -> dict[str, float]:
+        """Mean rollout noise scale per action group (what the structured head chose)."""
+        groups = self.agent.model.action_groups
+        out = {}
+        for name in ("pos", "rot", "grip"):
+            dims = list(groups.indices(name))
+            if dims:
+                out[f"sigma_{name}"] = float(sampled.sigma[..., dims].mean())
+        return out
+
+    # -- state for checkpoints -------------------------------------------------------------
+    def train_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """(tensors, JSON scalars) to resume this learner from: optimiser, generator, counters."""
+        tensors, opt_scalars = optimizer_tensors(self.optimizer, "opt/")
+        tensors[GENERATOR] = self.generator.get_state()
+        return snapshot(tensors), {"optimizer": opt_scalars, "updates": self.updates, "returns": self.returns.state()}
+
+    def load_train_state(self, tensors: dict[str, torch.Tensor], scalars: dict) -> None:
+        restore_optimizer(self.optimizer, tensors, scalars["optimizer"], "opt/")
+        self.generator.set_state(tensors[GENERATOR])
+        self.updates = int(scalars.get("updates", 0))
+        self.returns = RunningMoments(**scalars.get("returns", {}))
+
+
+__all__ = ["PPOConfig", "PPOLearner"]
