@@ -1,21 +1,18 @@
-"""Named presets for `structrl train`: methods (exploration schemes) and tasks."""
+"""Named presets for `structrl train`: the base noise level of its methods, and tasks.
+
+The methods themselves are the exploration registry's (`structrl.exploration.METHODS`).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 from structrl.agent import ExplorationSpec
+from structrl.exploration import METHODS
 
-# The paper's comparisons (Sec. 5, ablation b). sigma is the base noise level in the policy's
-# action space (controller units); the in-chain schemes ignore it and use their own scales.
-METHODS: dict[str, ExplorationSpec] = {
-    "structrl": ExplorationSpec("structrl", 0.05),
-    "structrl_rho_low": ExplorationSpec("structrl_rho_low", 0.05),
-    "gaussian": ExplorationSpec("gaussian", 0.05),
-    "flow_sde": ExplorationSpec("flow_sde", 0.05),
-    "flow_noise": ExplorationSpec("flow_noise", 0.05),
-    "flow_sde_structured": ExplorationSpec("flow_sde_structured", 0.05),
-}
+# The paper's comparisons (Sec. 5, ablation b) at one base noise level in the policy's action
+# space (controller units); the in-chain methods ignore it and use their own scales.
+METHOD_SIGMA = 0.05
 
 
 @dataclass(frozen=True)
@@ -37,11 +34,6 @@ TASKS: dict[str, TaskPreset] = {
 
 
 def method(name: str, sigma: float | None = None) -> ExplorationSpec:
-    if name not in METHODS:
-        import difflib
-
-        close = difflib.get_close_matches(name, METHODS, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ValueError(f"unknown method {name!r}{hint}; known: {sorted(METHODS)}")
-    spec = METHODS[name]
-    return spec if sigma is None else ExplorationSpec(spec.scheme, sigma, spec.overrides)
+    """The exploration of registered method `name` (a ValueError naming the known ones if none)."""
+    METHODS[name]  # raises for an unknown name
+    return ExplorationSpec(name, METHOD_SIGMA if sigma is None else sigma)

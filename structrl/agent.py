@@ -2,8 +2,10 @@
 tensors (to a weight store, a checkpoint, or a rollout worker).
 
 Tensor names are prefixed: "model." (the flow decoder), "scheme." (noise parameters) and
-"value." (the critic). Checkpoints written by the agent keep the decoder under the plain names
-an SFT checkpoint uses, so `FlowPolicy.from_checkpoint` reads either.
+"value." (the critic). A checkpoint written by the agent holds the decoder as its model weights
+under the plain names an SFT checkpoint uses (so `FlowPolicy.from_checkpoint` reads either) and
+the scheme and value tensors as its extra weights. The model is built through the model registry
+from the family the checkpoint or config names.
 """
 
 from __future__ import annotations
@@ -15,46 +17,41 @@ import numpy as np
 import torch
 from torch import nn
 
-from structrl.checkpoint import (
-    EXTRA_PREFIXES,
-    Checkpoint,
-    PolicyConfig,
-    load_checkpoint,
-    load_weights_strict,
-    save_checkpoint,
-)
+from structrl.acting import Acted, act
+from structrl.checkpoint import Checkpoint, PolicyConfig, load_checkpoint, load_weights_strict, save_checkpoint
 from structrl.data.normalize import NormStats
 from structrl.exploration import ExplorationScheme, Sampled, make_scheme
-from structrl.models.base import Observation
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+from structrl.models.base import FlowModel
+from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
 from structrl.models.value import ValueHead
+
+MODEL_PREFIX = "model."
 
 
 @dataclass(frozen=True)
 class ExplorationSpec:
-    """Which exploration scheme, at which base noise level, with which overrides (JSON-able)."""
+    """Which exploration method, at which base noise level, with which overrides (JSON-able)."""
 
-    scheme: str = "structrl"
+    method: str = "structrl"
     sigma: float = 0.2
     overrides: tuple[tuple[str, object], ...] = ()
 
-    def build(self, model, denoise_steps: int) -> ExplorationScheme:
-        return make_scheme(self.scheme, model, denoise_steps=denoise_steps, sigma=self.sigma, **dict(self.overrides))
+    def build(self, model: FlowModel, denoise_steps: int) -> ExplorationScheme:
+        return make_scheme(self.method, model, denoise_steps=denoise_steps, sigma=self.sigma, **dict(self.overrides))
 
     def to_dict(self) -> dict:
-        return {"scheme": self.scheme, "sigma": self.sigma, "overrides": [list(kv) for kv in self.overrides]}
+        return {"method": self.method, "sigma": self.sigma, "overrides": [list(kv) for kv in self.overrides]}
 
     @classmethod
     def from_dict(cls, d: dict) -> ExplorationSpec:
+        method = d["method"] if "method" in d else d["scheme"]  # "scheme": the key of older checkpoints
         return cls(
-            scheme=d["scheme"], sigma=float(d["sigma"]), overrides=tuple(tuple(kv) for kv in d.get("overrides", []))
+            method=method, sigma=float(d["sigma"]), overrides=tuple(tuple(kv) for kv in d.get("overrides", []))
         )
 
 
 class Agent(nn.Module):
-    def __init__(
-        self, model: TransformerFlow, stats: NormStats, policy: PolicyConfig, exploration: ExplorationSpec
-    ) -> None:
+    def __init__(self, model: FlowModel, stats: NormStats, policy: PolicyConfig, exploration: ExplorationSpec) -> None:
         super().__init__()
         self.model = model
         self.scheme = exploration.build(model, policy.denoise_steps)
@@ -66,65 +63,65 @@ class Agent(nn.Module):
     # -- construction ----------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, path: str | Path | Checkpoint, exploration: ExplorationSpec | None = None) -> Agent:
-        """From an SFT checkpoint (fresh noise and value heads) or an agent checkpoint (all)."""
+        """From an SFT checkpoint (fresh noise and value heads) or an agent checkpoint (all, when
+        `exploration` is the one it was saved with)."""
         ckpt = path if isinstance(path, Checkpoint) else load_checkpoint(path)
         saved = ckpt.extra.get("exploration")
+        saved = ExplorationSpec.from_dict(saved) if saved else None
         if exploration is None:
-            exploration = ExplorationSpec.from_dict(saved) if saved else ExplorationSpec()
-        model = TransformerFlow(ckpt.model_config)
-        agent = cls(model, ckpt.stats, ckpt.policy, exploration)
-        decoder = {k: v for k, v in ckpt.weights.items() if not k.startswith(EXTRA_PREFIXES)}
-        load_weights_strict(model, decoder, source=str(ckpt.path))
-        extras = {k: v for k, v in ckpt.weights.items() if k.startswith(EXTRA_PREFIXES)}
-        if extras and saved == exploration.to_dict():
-            agent.load_tensors({**{f"model.{k}": v for k, v in decoder.items()}, **extras})
+            exploration = saved or ExplorationSpec()
+        agent = cls(ckpt.build_model(), ckpt.stats, ckpt.policy, exploration)
+        if ckpt.extra_weights and saved == exploration:
+            agent.load_tensors({**agent._model_tensors(), **ckpt.extra_weights})
         return agent
 
     @classmethod
     def from_config(cls, config: dict) -> Agent:
         """An agent with fresh weights from `config_dict()` output (e.g. a weight store's config)."""
         try:
-            model = TransformerFlow(FlowModelConfig(**config["model"]))
+            model = build_model(config.get("family", DEFAULT_FAMILY), config["model"])
             policy = PolicyConfig(**config["policy"])
             stats = NormStats.from_dict(config["stats"])
             exploration = ExplorationSpec.from_dict(config["exploration"])
         except (KeyError, TypeError) as e:
-            raise ValueError(f"not an agent config (model, policy, stats, exploration): {e!r}") from None
+            raise ValueError(f"not an agent config (family, model, policy, stats, exploration): {e!r}") from None
         return cls(model, stats, policy, exploration)
 
     # -- tensors ---------------------------------------------------------------------------
     def tensors(self) -> dict[str, torch.Tensor]:
         return {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
 
+    def _model_tensors(self) -> dict[str, torch.Tensor]:
+        return {k: v for k, v in self.state_dict().items() if k.startswith(MODEL_PREFIX)}
+
     def load_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         load_weights_strict(self, tensors, source="agent tensors")
 
     def config_dict(self) -> dict:
-        return {"model": self.model.config.to_dict(), "policy": asdict(self.policy),
+        return {"family": family_of(self.model), "model": self.model.config.to_dict(), "policy": asdict(self.policy),
                 "exploration": self.exploration.to_dict(), "stats": self.stats.to_dict()}  # fmt: skip
 
     def save(self, path: str | Path, *, step: int, extra: dict | None = None, **train_state) -> Path:
-        own = self.tensors()
-        extras = {k: v for k, v in own.items() if not k.startswith("model.")}
+        """A checkpoint: the decoder as its model, the scheme and value tensors as extra weights."""
+        extras = {k: v for k, v in self.tensors().items() if not k.startswith(MODEL_PREFIX)}
         return save_checkpoint(
             path, model=self.model, policy=self.policy, stats=self.stats, step=step,
             extra={**(extra or {}), "exploration": self.exploration.to_dict()}, extra_weights=extras, **train_state,
         )  # fmt: skip
 
     # -- acting ----------------------------------------------------------------------------
-    def observation(self, obs: dict[str, np.ndarray]) -> Observation:
-        state = obs["state"]
-        if state.shape[-1] != self.stats.obs_dim:
-            raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {self.stats.obs_dim}")
-        device = next(self.parameters()).device
-        rgb = torch.from_numpy(obs["rgb"]).to(device) if "rgb" in obs else None
-        return Observation(state=torch.from_numpy(self.stats.normalize_obs(state)).to(device), rgb=rgb)
+    def _device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def acted(self, obs: dict[str, np.ndarray], *, generator=None, explore: bool = True) -> Acted:
+        """The act path (`structrl.acting.act`) with this agent's scheme."""
+        return act(self.model, self.stats, self.scheme, obs, generator=generator, explore=explore,
+                   device=self._device())  # fmt: skip
 
     @torch.no_grad()
     def act(
         self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None, explore: bool = True
     ) -> tuple[np.ndarray, Sampled]:
         """(chunk [N, C, D] in env units, the Sampled record in the policy's action space)."""
-        ctx = self.model.encode(self.observation(obs))
-        sampled = self.scheme.sample(self.model, ctx, generator, explore=explore)
-        return self.stats.unnormalize_action(sampled.action.cpu().numpy()), sampled
+        out = self.acted(obs, generator=generator, explore=explore)
+        return out.action, out.sampled

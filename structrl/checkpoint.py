@@ -1,29 +1,37 @@
 """One checkpoint format: safetensors weights + JSON config + normalisation statistics.
 
 A checkpoint is a directory, written atomically:
-  model.safetensors      model weights
-  config.json            {"format": 1, "model": FlowModelConfig, "policy": {...}, "step": k, "extra": {...}}
+  model.safetensors      the flow model's weights
+  extra.safetensors      optional: tensors stored beside the model under their owner's names
+                         (an RL agent's noise and value heads, see `structrl.agent`)
+  config.json            {"format": 2, "family": <model family>, "model": <the family's config>,
+                          "policy": {...}, "step": k, "extra": {...}}
   stats.json             NormStats
   train_state.safetensors + train_state.json   optional: optimiser tensors / scalars, RNG state
 Nothing here is pickled: optimiser state is flattened into tensors and JSON scalars.
+
+The model is built through the model registry (`structrl.models.registry`) from the family and
+its config. Format 1 (no family field: the "transformer_flow" decoder) kept the extra tensors in
+model.safetensors; they are read as the tensors that are not the model's own.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from structrl.data.io import atomic_dir
 from structrl.data.normalize import NormStats
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+from structrl.models.base import FlowModel
+from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of, model_config
 
-FORMAT_VERSION = 1
-# Tensor-name prefixes of an RL agent's parts stored beside the decoder (structrl.agent).
-EXTRA_PREFIXES = ("scheme.", "value.")
+FORMAT_VERSION = 2
+READABLE_FORMATS = (1, 2)
 
 
 class CheckpointError(ValueError):
@@ -46,19 +54,20 @@ class PolicyConfig:
 
 @dataclass
 class Checkpoint:
-    model_config: FlowModelConfig
+    family: str  # the model registry's name for the model's family
+    model_config: Any  # that family's config
     policy: PolicyConfig
     stats: NormStats
-    weights: dict[str, torch.Tensor]
+    weights: dict[str, torch.Tensor]  # the model's own tensors
     step: int = 0
     extra: dict = field(default_factory=dict)
+    extra_weights: dict[str, torch.Tensor] = field(default_factory=dict)  # stored beside the model
     path: Path | None = None
 
-    def build_model(self) -> TransformerFlow:
-        """The flow decoder; tensors of an agent's other parts (EXTRA_PREFIXES) are left out."""
-        model = TransformerFlow(self.model_config)
-        decoder = {k: v for k, v in self.weights.items() if not k.startswith(EXTRA_PREFIXES)}
-        load_weights_strict(model, decoder, source=str(self.path))
+    def build_model(self) -> FlowModel:
+        """The flow model with its weights (through the model registry)."""
+        model = build_model(self.family, self.model_config)
+        load_weights_strict(model, self.weights, source=str(self.path))
         return model
 
 
@@ -139,7 +148,7 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, tensors: dict[str, to
 def save_checkpoint(
     path: str | Path,
     *,
-    model: TransformerFlow,
+    model: FlowModel,
     policy: PolicyConfig,
     stats: NormStats,
     step: int,
@@ -148,18 +157,21 @@ def save_checkpoint(
     train_scalars: dict | None = None,
     extra_weights: dict[str, torch.Tensor] | None = None,
 ) -> Path:
-    """Write a checkpoint directory atomically. `extra_weights` (e.g. a value or noise head)
-    are stored beside the model in model.safetensors under their own prefixes."""
+    """Write a checkpoint directory atomically. `extra_weights` (e.g. a value or noise head) are
+    stored in extra.safetensors under the caller's names and come back as `extra_weights`."""
     path = Path(path)
+    family = family_of(model)
     weights = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    for k, v in (extra_weights or {}).items():
-        weights[k] = v.detach().cpu().contiguous()
     with atomic_dir(path) as tmp:
         save_file(weights, str(tmp / "model.safetensors"))
+        if extra_weights:
+            extras = {k: v.detach().cpu().contiguous() for k, v in extra_weights.items()}
+            save_file(extras, str(tmp / "extra.safetensors"))
         config = {
             "format": FORMAT_VERSION,
+            "family": family,
             "model": model.config.to_dict(),
-            "policy": policy.__dict__,
+            "policy": asdict(policy),
             "step": int(step),
             "extra": extra or {},
         }
@@ -195,26 +207,45 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         config = json.loads((path / "config.json").read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path / 'config.json'} is not valid JSON: {e}") from None
-    if config.get("format") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {path} has format {config.get('format')!r}, expected {FORMAT_VERSION}")
+    version = config.get("format")
+    if version not in READABLE_FORMATS:
+        raise CheckpointError(f"checkpoint {path} has format {version!r}, expected one of {READABLE_FORMATS}")
+    family = config.get("family", DEFAULT_FAMILY)
     try:
-        model_config = FlowModelConfig(**config["model"])
+        cfg = model_config(family, config["model"])
         policy = PolicyConfig(**config["policy"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path} has an invalid config: {e}") from None
-    try:
-        weights = load_file(str(path / "model.safetensors"))
-    except Exception as e:  # safetensors raises its own error types for corrupt files
-        raise CheckpointError(f"{path / 'model.safetensors'} cannot be read: {e}") from None
+    weights = _read_tensors(path / "model.safetensors")
+    extra_weights = _read_tensors(path / "extra.safetensors") if (path / "extra.safetensors").exists() else {}
+    if version == 1:
+        weights, extra_weights = _split_format1(family, cfg, weights)
     return Checkpoint(
-        model_config=model_config,
+        family=family,
+        model_config=cfg,
         policy=policy,
         stats=NormStats.load(path / "stats.json"),
         weights=weights,
         step=int(config.get("step", 0)),
         extra=config.get("extra", {}),
+        extra_weights=extra_weights,
         path=path,
     )
+
+
+def _read_tensors(file: Path) -> dict[str, torch.Tensor]:
+    try:
+        return load_file(str(file))
+    except Exception as e:  # safetensors raises its own error types for corrupt files
+        raise CheckpointError(f"{file} cannot be read: {e}") from None
+
+
+def _split_format1(family: str, config: Any, weights: dict) -> tuple[dict, dict]:
+    """Format 1 stored extra tensors in model.safetensors: (the model's tensors, the others).
+    The model is built on the meta device for its tensor names (no memory, no initialisation)."""
+    with torch.device("meta"):
+        own = set(build_model(family, config).state_dict())
+    return {k: v for k, v in weights.items() if k in own}, {k: v for k, v in weights.items() if k not in own}
 
 
 def load_train_state(path: str | Path) -> tuple[dict[str, torch.Tensor], dict] | None:

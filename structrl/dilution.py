@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from structrl.envs.groups import GROUP_NAMES, ActionGroups
-from structrl.flow import euler_step, flow_times, sample_noise
+from structrl.flow import euler_integrate, sample_noise
 from structrl.models.base import FlowModel, Observation
 from structrl.noise import ar1_sample
 
@@ -113,13 +113,16 @@ def rollout_chunks(
     inchain_step: int,
     generator: torch.Generator,
 ) -> torch.Tensor:
-    """Executed chunks [B, C, D] with a perturbation at `site` ("none", "action" or "chain")."""
-    times = flow_times(steps)
+    """Executed chunks [B, C, D] with a perturbation at `site` ("none", "action" or "chain"):
+    in-chain, it is added to the state before Euler step `inchain_step`."""
     x = sample_noise(ctx.shape[0], model.chunk_size, model.action_dim, generator=generator, device=ctx.device)
-    for k in range(steps):
-        if site == "chain" and k == inchain_step:
-            x = x + ar1_sample(sigma, rho, generator)
-        x, _, _ = euler_step(model, x, times[k], 1.0 / steps, ctx)
+    start = 0
+    if site == "chain":
+        if inchain_step > 0:
+            x = euler_integrate(model, ctx, x, steps, stop_step=inchain_step).states[-1]
+        x = x + ar1_sample(sigma, rho, generator)
+        start = inchain_step
+    x = euler_integrate(model, ctx, x, steps, start_step=start).x0
     if site == "action":
         x = x + ar1_sample(sigma, rho, generator)
     return x

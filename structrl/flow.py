@@ -19,9 +19,10 @@ from structrl.rng import Generator, randn
 class FlowTrace:
     """The result of integrating the ODE.
 
-    states[k] is the chunk after k Euler steps: states[0] = x1, states[T] = x0 (clean).
-    times[k] is the flow time of states[k] (1 - k / T). hidden is the decoder's hidden from the
-    last velocity evaluation (the one producing x0), [B, C, d_h].
+    states[k] is the chunk after k Euler steps: states[0] = x1, states[T] = x0 (clean) for the
+    full ODE (a partial integration starts and stops at other states). times[k] is the flow time
+    of states[k] (1 - k / T). hidden is the decoder's hidden from the last velocity evaluation
+    (the one producing states[-1]), [B, C, d_h].
     """
 
     states: list[torch.Tensor]
@@ -53,25 +54,34 @@ def euler_step(
 
 
 def euler_integrate(
-    model: FlowModel, ctx: torch.Tensor, x_start: torch.Tensor, steps: int, *, start_step: int = 0
+    model: FlowModel,
+    ctx: torch.Tensor,
+    x_start: torch.Tensor,
+    steps: int,
+    *,
+    start_step: int = 0,
+    stop_step: int | None = None,
 ) -> FlowTrace:
-    """Integrate from Euler state `start_step` (x_start at time 1 - start_step/T) down to t = 0.
+    """Integrate from Euler state `start_step` (x_start at time 1 - start_step/T) to state
+    `stop_step` (None: T, i.e. down to t = 0).
 
     With start_step = 0 this is the full ODE from x1; with start_step = T - n it replays the
-    last n steps from a stored state x_{t_n} (last-step replay).
+    last n steps from a stored state x_{t_n} (last-step replay); a stop_step < T ends early, at
+    a state where a sampler injects noise or jumps. `states[-1]` is then x at `stop_step`.
     """
     times = flow_times(steps)
-    if not 0 <= start_step < steps:
-        raise ValueError(f"start_step must be in [0, {steps}), got {start_step}")
+    stop = steps if stop_step is None else stop_step
+    if not 0 <= start_step < stop <= steps:
+        raise ValueError(f"need 0 <= start_step < stop_step <= {steps}, got {start_step} and {stop}")
     delta = 1.0 / steps
     x = x_start
     states = [x]
     h = None
-    for k in range(start_step, steps):
+    for k in range(start_step, stop):
         x, _, h = euler_step(model, x, times[k], delta, ctx)
         states.append(x)
     assert h is not None
-    return FlowTrace(states=states, times=times[start_step:], hidden=h)
+    return FlowTrace(states=states, times=times[start_step : stop + 1], hidden=h)
 
 
 def sample_noise(

@@ -1,6 +1,8 @@
 """Action-space noise: the Gaussian baseline (paper Eq. 6) and StructRL's structured noise.
 
-Pure functions first (paper equations), then small modules that produce their parameters.
+Pure functions first (paper equations), then the two noise laws as objects (`GaussianLaw`,
+`StructuredLaw`: draw, log_prob, entropy over one batch's parameters), then small modules that
+produce those parameters from the decoder's hidden (`GaussianNoise`, `StructuredNoiseHead`).
 
 Structured noise (Eq. 10-14): per action dimension d an AR(1) sequence along the chunk axis,
     eps_1 ~ N(0, 1),  eps_{c+1} = rho_d eps_c + sqrt(1 - rho_d^2) zeta_c,
@@ -128,16 +130,51 @@ def structured_entropy(sigma: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
     )
 
 
-def structured_covariance(sigma: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
-    """Full covariance [B, C*D, C*D] of vec(Delta) (C-major), for references and small checks."""
-    b, c, d = sigma.shape
-    idx = torch.arange(c, device=sigma.device)
-    lag = (idx[:, None] - idx[None]).abs()  # [C, C]
-    r = rho[None, None, :] ** lag[..., None]  # [C, C, D]
-    cov = sigma[:, :, None, :] * sigma[:, None, :, :] * r[None]  # [B, C, C, D]
-    eye = torch.eye(d, dtype=sigma.dtype, device=sigma.device)
-    full = cov[..., None] * eye  # [B, C, C, D, D]
-    return full.permute(0, 1, 3, 2, 4).reshape(b, c * d, c * d)
+def gaussian_entropy(sigma: torch.Tensor) -> torch.Tensor:
+    """Differential entropy [B] of i.i.d. N(0, sigma^2) entries: sum (log(2 pi e) / 2 + log sigma)."""
+    _check_chunk("sigma", sigma)
+    _check_sigma(sigma)
+    return (0.5 * (math.log(2 * math.pi) + 1) + torch.log(sigma)).sum(dim=(1, 2))
+
+
+# ---------------------------------------------------------------------------- laws
+@dataclass(frozen=True)
+class GaussianLaw:
+    """i.i.d. N(0, sigma^2) noise on every entry of a chunk (paper Eq. 6)."""
+
+    sigma: torch.Tensor  # [B, C, D]
+    rho: None = None
+
+    def draw(self, generator: Generator = None) -> torch.Tensor:
+        """Delta [B, C, D]: one standard normal per entry from `generator`, scaled by sigma."""
+        return self.sigma * randn(self.sigma.shape, generator, dtype=self.sigma.dtype, device=self.sigma.device)
+
+    def log_prob(self, delta: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(delta, self.sigma)
+
+    def entropy(self) -> torch.Tensor:
+        return gaussian_entropy(self.sigma)
+
+
+@dataclass(frozen=True)
+class StructuredLaw:
+    """StructRL's noise: AR(1) along the chunk with coefficient rho [D], scaled by sigma (Eq. 10-14)."""
+
+    sigma: torch.Tensor  # [B, C, D]
+    rho: torch.Tensor  # [D]
+
+    def draw(self, generator: Generator = None) -> torch.Tensor:
+        return ar1_sample(self.sigma, self.rho, generator)
+
+    def log_prob(self, delta: torch.Tensor) -> torch.Tensor:
+        return structured_log_prob(delta, self.sigma, self.rho)
+
+    def entropy(self) -> torch.Tensor:
+        return structured_entropy(self.sigma, self.rho)
+
+
+# The density of one noise draw: draw(generator), log_prob(delta) [B], entropy() [B].
+NoiseLaw = GaussianLaw | StructuredLaw
 
 
 @dataclass(frozen=True)
@@ -169,9 +206,6 @@ def noise_regularizer(
 
 
 # ---------------------------------------------------------------------------- modules
-# Paper App. G defaults: AR(1) rho and multiplier bounds per (pos, rot, grip).
-DEFAULT_RHO = {"pos": 0.8, "rot": 0.6, "grip": 0.7}
-DEFAULT_BOUNDS = {"pos": (0.1, 2.0), "rot": (0.1, 1.5), "grip": (0.1, 3.0)}
 RHO_MAX = 0.99
 
 
@@ -190,6 +224,8 @@ def _logit(p: torch.Tensor) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class StructuredNoiseConfig:
+    """The structured law's head; rho and bounds per (pos, rot, grip) default to paper App. G."""
+
     sigma_base: float = 0.2
     rho: tuple[float, float, float] = (0.8, 0.6, 0.7)  # pos, rot, grip
     bounds: tuple[tuple[float, float], ...] = ((0.1, 2.0), (0.1, 1.5), (0.1, 3.0))
@@ -254,6 +290,12 @@ class StructuredNoiseHead(nn.Module):
         """(sigma [B, C, D], rho [D]) for decoder hiddens h [B, C, d_h]."""
         return self.config.sigma_base * self.multiplier(h), self.rho()
 
+    def law(self, h: torch.Tensor, *, scale: float | None = None) -> StructuredLaw:
+        """The law for hiddens h [B, C, d_h]: sigma = scale * multiplier(h) (scale: sigma_base
+        when None; in-chain, the step's own std), rho per dimension."""
+        base = self.config.sigma_base if scale is None else scale
+        return StructuredLaw(base * self.multiplier(h), self.rho())
+
 
 class GaussianNoise(nn.Module):
     """The action-space Gaussian baseline: sigma fixed, or learnable (one log-sigma per dim)."""
@@ -270,3 +312,7 @@ class GaussianNoise(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         return torch.exp(self.log_sigma).expand(*h.shape[:2], -1)
+
+    def law(self, h: torch.Tensor) -> GaussianLaw:
+        """The law for a batch of hiddens h [B, C, d_h] (only their shape is read)."""
+        return GaussianLaw(self(h))

@@ -1,7 +1,8 @@
-"""A flow model used as a policy: normalise the observation, integrate the ODE, unnormalise.
+"""A flow model used as a deterministic policy: normalise the observation, integrate the ODE from
+a seeded x1, unnormalise (`structrl.acting.act` with `EulerODE`).
 
-`FlowPolicy.act` is the deterministic policy (clean chunk from a seeded x1). Exploration schemes
-wrap the same pieces and add action-space or in-chain noise.
+`FlowPolicy.act` gives the clean chunk an exploration scheme gives with explore=False from the
+same generator; the agent (`structrl.agent`) adds the scheme's noise and a value head.
 """
 
 from __future__ import annotations
@@ -11,9 +12,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from structrl.acting import EulerODE, act, model_input
 from structrl.checkpoint import Checkpoint, PolicyConfig, load_checkpoint
 from structrl.data.normalize import NormStats
-from structrl.flow import euler_sample
 from structrl.models.base import FlowModel, Observation
 
 
@@ -26,22 +27,17 @@ class FlowPolicy:
 
     @classmethod
     def from_checkpoint(cls, path_or_ckpt, *, device: str | torch.device = "cpu") -> FlowPolicy:
+        """From an SFT or an agent checkpoint (its model; the agent's extra tensors are not read)."""
         ckpt = path_or_ckpt if isinstance(path_or_ckpt, Checkpoint) else load_checkpoint(path_or_ckpt)
         model = ckpt.build_model().to(device).eval()
         return cls(model=model, stats=ckpt.stats, config=ckpt.policy, device=torch.device(device))
 
     def observation(self, obs: dict[str, np.ndarray]) -> Observation:
         """Numpy env observation ([N, S] state, optional [N, H, W, 3] rgb) -> model input."""
-        state = obs["state"]
-        if state.shape[-1] != self.stats.obs_dim:
-            raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {self.stats.obs_dim}")
-        st = torch.from_numpy(self.stats.normalize_obs(state)).to(self.device)
-        rgb = torch.from_numpy(obs["rgb"]).to(self.device) if "rgb" in obs else None
-        return Observation(state=st, rgb=rgb)
+        return model_input(self.stats, obs, self.device)
 
     @torch.inference_mode()
     def act(self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None) -> np.ndarray:
         """Clean action chunk [N, C, D] in the env's action units."""
-        ctx = self.model.encode(self.observation(obs))
-        trace = euler_sample(self.model, ctx, self.config.denoise_steps, generator=generator)
-        return self.stats.unnormalize_action(trace.x0.cpu().numpy())
+        ode = EulerODE(self.config.denoise_steps)
+        return act(self.model, self.stats, ode, obs, generator=generator, explore=False, device=self.device).action

@@ -11,12 +11,12 @@ from torch.distributions import Normal
 from structrl.envs.groups import action_groups
 from structrl.exploration import (
     CONSISTENCY_VARIANTS,
-    SCHEMES,
     ActionSpaceConfig,
     ActionSpaceScheme,
     consistency_variant,
     flow_sde_moments,
     make_scheme,
+    method_names,
 )
 from structrl.flow import euler_sample, flow_times
 from structrl.models import FlowModelConfig, Observation, TransformerFlow
@@ -35,7 +35,7 @@ def ctx_for(model, b=8, seed=0):
     return model.encode(Observation(state=torch.randn(b, 6, generator=torch.Generator().manual_seed(seed))))
 
 
-@pytest.mark.parametrize("name", SCHEMES)
+@pytest.mark.parametrize("name", method_names())
 @pytest.mark.parametrize("steps", [1, 2, 4])
 def test_replayed_log_prob_equals_rollout_log_prob(name, steps):
     model = tiny_model()
@@ -279,7 +279,7 @@ def test_unknown_scheme():
         make_scheme("ppo", tiny_model(), denoise_steps=4)
 
 
-@pytest.mark.parametrize("name", SCHEMES)
+@pytest.mark.parametrize("name", method_names())
 @pytest.mark.parametrize("explore", [True, False])
 def test_per_row_generators_give_each_block_its_solo_draws(name, explore):
     """A batch drawn with RowGenerators equals each block sampled alone with its generator."""

@@ -2,7 +2,8 @@
 
 `create_app` takes its collaborators (engine, replay sink, weight follower, metrics) and owns
 no globals. Bodies are JSON or msgpack (`Content-Type`); responses follow `Accept`, else the
-request's format. Client mistakes become 4xx with a message naming the field (see `schema`);
+request's format. The /act answer is `structrl.api.ActResult`, the class the client parses it
+with. Client mistakes become 4xx with a message naming the field (see `schema`);
 an unexpected server fault is a 500 that names no client field.
 """
 
@@ -23,13 +24,23 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.inference.batcher import DynamicBatcher
-from services.inference.engine import ActResult, PolicyEngine
+from services.inference.engine import BatchShare, PolicyEngine
 from services.inference.follower import Health, WeightFollower
 from services.inference.ingest import TransitionSink
 from services.inference.openapi import act_openapi, transitions_openapi
-from services.inference.schema import JSON, MSGPACK, RequestError, decode_body, media_type, parse_act, parse_transitions
+from services.inference.schema import (
+    JSON,
+    MSGPACK,
+    ActRequest,
+    RequestError,
+    decode_body,
+    media_type,
+    parse_act,
+    parse_transitions,
+)
 from services.metrics import InferenceMetrics
 from services.store import WeightStore
+from structrl.api import ActResult
 from structrl.wire import jsonable, packb
 
 log = logging.getLogger("structrl.inference")
@@ -115,23 +126,18 @@ def _respond(payload: dict, request: Request, kind: str) -> Response:
     return Response(json.dumps(jsonable(payload)), media_type=JSON)
 
 
-def _act_payload(result: ActResult, *, batched: bool, explore: bool, seed: int | None) -> dict:
-    one = (lambda x: x) if batched else (lambda x: x[0])
-    arrays = result.policy_arrays
-    payload = {
-        "action": one(result.action),
-        "clean_action": one(result.clean_action),
-        "latent": one(arrays["latent"]),
-        "latent_index": one(arrays["latent_index"]),
-        "log_prob": one(arrays["log_prob"]),
-        "policy_version": result.version,
-        "explore": explore,
-        "seed": seed,
-    }
-    for extra in ("target", "chain"):  # what in-chain schemes need to be scored later
-        if extra in arrays:
-            payload[extra] = one(arrays[extra])
-    return payload
+def _act_result(share: BatchShare, req: ActRequest, *, request_id: str | None, timing: dict) -> ActResult:
+    """The /act answer for one request (without its batch axis when the request had none)."""
+    one = (lambda x: x) if req.batched else (lambda x: x[0])
+    arrays = share.policy_arrays
+    return ActResult(
+        action=one(share.action), clean_action=one(share.clean_action), latent=one(arrays["latent"]),
+        latent_index=one(arrays["latent_index"]), log_prob=one(arrays["log_prob"]), policy_version=share.version,
+        explore=req.explore, seed=req.seed, server_timing=timing, request_id=request_id,
+        # what in-chain schemes need to be scored later
+        target=one(arrays["target"]) if "target" in arrays else None,
+        chain=one(arrays["chain"]) if "chain" in arrays else None,
+    )  # fmt: skip
 
 
 def create_app(
@@ -192,16 +198,14 @@ def create_app(
         kind = media_type(request.headers.get("content-type"))
         body = decode_body(await read_body(request, config.max_body_bytes), kind)
         req = parse_act(body, engine.spec, max_rows=config.max_batch_rows)
-        result, info = await batcher.submit(req, req.rows)
+        share, info = await batcher.submit(req, req.rows)
         metrics.queue_wait.observe(info.queue_s)
-        payload = _act_payload(result, batched=req.batched, explore=req.explore, seed=req.seed)
-        if "request_id" in body:
-            payload["request_id"] = body["request_id"]
-        payload["server_timing"] = {
-            "queue_ms": 1e3 * info.queue_s, "model_ms": 1e3 * result.model_s, "batch_rows": result.batch_rows,
+        timing = {
+            "queue_ms": 1e3 * info.queue_s, "model_ms": 1e3 * share.model_s, "batch_rows": share.batch_rows,
             "batch_requests": info.batch_requests, "total_ms": 1e3 * (time.perf_counter() - t0),
         }  # fmt: skip
-        return _respond(payload, request, kind)
+        result = _act_result(share, req, request_id=body.get("request_id"), timing=timing)
+        return _respond(result.to_payload(), request, kind)
 
     @app.post("/transitions", openapi_extra=transitions_openapi(engine.spec), summary="Ingest chunk transitions")
     async def transitions(request: Request) -> Response:

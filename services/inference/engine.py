@@ -4,7 +4,8 @@
 their explore flag (one forward each) and draws every request's randomness from its own
 generator (`structrl.rng.RowGenerators`), so a request with a seed gets exactly the chunk it
 would get alone, however it was batched. For schemes whose draws are not per row (Flow-SDE's
-stochastic step) a seeded request runs as its own forward.
+stochastic step) a seeded request runs as its own forward. A forward is the library's act path
+(`structrl.acting.act`), the one `Agent.act` runs.
 
 Weights swap between batches: `install` loads new tensors into a spare agent while the active
 one keeps serving, then exchanges the two under the lock a batch holds for its whole forward,
@@ -22,14 +23,15 @@ import numpy as np
 import torch
 
 from services.inference.schema import ActRequest, PolicySpec
+from structrl.acting import act
 from structrl.agent import Agent
-from structrl.models.base import Observation
+from structrl.models.registry import DEFAULT_FAMILY
 from structrl.rng import RowGenerators
 
 
 @dataclass
-class ActResult:
-    """One request's share of a batch: arrays with the request's rows ([B, ...])."""
+class BatchShare:
+    """One request's share of a batched forward: arrays with the request's rows ([B, ...])."""
 
     action: np.ndarray  # [B, C, D] executed chunk in env units (unclipped)
     clean_action: np.ndarray  # [B, C, D] the noise-free chunk in env units
@@ -43,14 +45,19 @@ class WeightMismatchError(ValueError):
     """New weights whose architecture differs from the served policy's."""
 
 
+def _architecture(config: dict) -> tuple:
+    """(model family, model config, policy config) of an agent config (`Agent.config_dict`)."""
+    return config.get("family", DEFAULT_FAMILY), config.get("model"), config.get("policy")
+
+
 def policy_spec(agent: Agent) -> PolicySpec:
-    cfg = agent.model.config
+    model = agent.model
     return PolicySpec(
         obs_dim=agent.stats.obs_dim,
-        chunk_size=cfg.chunk_size,
-        action_dim=cfg.action_dim,
-        use_rgb=cfg.use_rgb,
-        image_size=cfg.image_size,
+        chunk_size=model.chunk_size,
+        action_dim=model.action_dim,
+        use_rgb=model.image_size is not None,
+        image_size=model.image_size,
         denoise_steps=agent.policy.denoise_steps,
     )
 
@@ -95,7 +102,6 @@ class PolicyEngine:
             "image_size": self.spec.image_size,
             "groups": agent.model.action_groups.to_dict(),
             "exploration": agent.exploration.to_dict(),
-            "scheme": agent.scheme.name,
             # the policy's action space: policy = (env - mean) / std; latents live there
             "action_mean": agent.stats.act_mean.tolist(),
             "action_std": agent.stats.act_std.tolist(),
@@ -110,10 +116,10 @@ class PolicyEngine:
         """Serve `version` from the next batch on; False (nothing changes) if it is not newer."""
         if version <= self.version:
             return False
-        if config.get("model") != self._config["model"] or config.get("policy") != self._config["policy"]:
+        if _architecture(config) != _architecture(self._config):
             raise WeightMismatchError(
                 f"version {version} has another architecture or policy config than the served one "
-                f"(model {config.get('model')} vs {self._config['model']})"
+                f"(model {_architecture(config)[:2]} vs {_architecture(self._config)[:2]})"
             )
         spare = self._spare
         if (
@@ -140,10 +146,10 @@ class PolicyEngine:
         return g.manual_seed(int(self._seeds.integers(2**62)) if seed is None else seed)
 
     @torch.inference_mode()  # no autograd bookkeeping at all: ~10% faster than no_grad at batch 1
-    def act(self, requests: list[ActRequest]) -> list[ActResult]:
+    def act(self, requests: list[ActRequest]) -> list[BatchShare]:
         """Results in request order. Runs one forward per explore flag (plus one per seeded
         request when the scheme's draws are not per row)."""
-        results: list[ActResult | None] = [None] * len(requests)
+        results: list[BatchShare | None] = [None] * len(requests)
         with self._lock:
             agent, version = self._active, self.version
             for explore in (True, False):
@@ -170,21 +176,17 @@ class PolicyEngine:
             generator = RowGenerators([self._generator(r.seed) for r in reqs], rows)
         else:
             generator = self._generator(reqs[0].seed if len(reqs) == 1 else None)
-        obs = Observation(
-            state=torch.from_numpy(agent.stats.normalize_obs(state)).to(self.device),
-            rgb=None if rgb is None else torch.from_numpy(rgb).to(self.device),
-        )
-        ctx = agent.model.encode(obs)
-        sampled = agent.scheme.sample(agent.model, ctx, generator, explore=explore)
-        arrays = {k: v.cpu().numpy() for k, v in sampled.tensors().items()}
-        action = agent.stats.unnormalize_action(arrays["action"])
-        clean = agent.stats.unnormalize_action(arrays["clean"])
+        obs = {"state": state} if rgb is None else {"state": state, "rgb": rgb}
+        acted = act(agent.model, agent.stats, agent.scheme, obs, generator=generator, explore=explore,
+                    device=self.device)  # fmt: skip
+        arrays = {k: v.cpu().numpy() for k, v in acted.sampled.tensors().items()}
+        action, clean = acted.action, acted.clean
         self.model_calls += 1
         dt = time.perf_counter() - t0
         start = 0
         for i, r in zip(group, reqs, strict=True):
             sl = slice(start, start + r.rows)
-            results[i] = ActResult(
+            results[i] = BatchShare(
                 action=action[sl], clean_action=clean[sl], policy_arrays={k: v[sl] for k, v in arrays.items()},
                 version=version, batch_rows=len(state), model_s=dt,
             )  # fmt: skip

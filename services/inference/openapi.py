@@ -1,13 +1,16 @@
-"""OpenAPI request bodies for /act and /transitions, with examples shaped like the served policy.
+"""OpenAPI descriptions of /act (request body and response) and /transitions (request body),
+with examples shaped like the served policy.
 
 The bodies are parsed by hand (JSON or msgpack, see `schema`), so FastAPI cannot derive their
 schema; these JSON Schemas describe the JSON form, and the msgpack form carries the same fields
-with arrays as {"dtype", "shape", "data"} maps.
+with arrays as {"dtype", "shape", "data"} maps. The /act response schema is the one
+`structrl.api.ActResult` derives from its own fields.
 """
 
 from __future__ import annotations
 
 from services.inference.schema import MSGPACK, TRANSITION_OPTIONAL, TRANSITION_REQUIRED, PolicySpec
+from structrl.api import ActResult
 
 
 def _numbers(*dims: str) -> dict:
@@ -50,7 +53,11 @@ def act_openapi(spec: PolicySpec) -> dict:
         "additionalProperties": False,
     }
     example = {"observation": {"state": [0.0] * spec.obs_dim}, "explore": True, "seed": 7}
-    return _body(schema, example)
+    answer = ActResult.openapi_schema(chunk_size=spec.chunk_size, action_dim=spec.action_dim,
+                                      denoise_steps=spec.denoise_steps)  # fmt: skip
+    responses = {"200": {"description": "the chunk and what the learner needs to score it later", "content": {
+        "application/json": {"schema": answer}, MSGPACK: {"schema": {"type": "string", "format": "binary"}}}}}
+    return _body(schema, example) | {"responses": responses}
 
 
 def transitions_openapi(spec: PolicySpec) -> dict:

@@ -1,5 +1,6 @@
-"""The HTTP API's request bodies: decoding (JSON or msgpack), validation against the served policy,
-and their OpenAPI description.
+"""The HTTP API's request bodies: decoding (JSON or msgpack) and validation against the served
+policy. Their OpenAPI description is written in `openapi`; the /act response is
+`structrl.api.ActResult`.
 
 Every check raises `RequestError` with the dotted path of the offending field, so a client sees
 e.g. `observation.state: expected 25 values per row, got 24`. Validation is complete before any
@@ -149,7 +150,7 @@ class PolicySpec:
     chunk_size: int
     action_dim: int
     use_rgb: bool
-    image_size: int
+    image_size: int | None  # the side of the square images the policy reads; None when it reads none
     denoise_steps: int
 
     @property

@@ -6,7 +6,9 @@ cannot be used for RL: `action_groups` raises instead of guessing.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 GROUP_NAMES = ("pos", "rot", "grip")
 
@@ -52,21 +54,23 @@ class ActionGroups:
         return cls(**{name: tuple(int(i) for i in d.get(name, ())) for name in GROUP_NAMES})
 
 
+# A control mode with this suffix holds the gripper fixed: the policy's action has no gripper
+# dimension and the controller's is formed by appending a constant gripper command (see
+# `FixedGripper` in maniskill.py).
+FIXED_GRIPPER_SUFFIX = "+fixed_gripper"
+
 # Panda arm with gripper: 3 translation, 3 rotation (axis-angle delta), 1 gripper.
 _EE_DELTA_POSE = ActionGroups(pos=(0, 1, 2), rot=(3, 4, 5), grip=(6,))
 
-CONTROL_MODE_GROUPS: dict[str, ActionGroups] = {
+CONTROL_MODE_GROUPS: Mapping[str, ActionGroups] = MappingProxyType({
     "pd_ee_delta_pose": _EE_DELTA_POSE,
     "pd_ee_target_delta_pose": _EE_DELTA_POSE,
     "pd_ee_pose": _EE_DELTA_POSE,
     # Position-only end-effector control: no rotation group.
     "pd_ee_delta_pos": ActionGroups(pos=(0, 1, 2), rot=(), grip=(3,)),
-}
-
-# A 6-D mode with the gripper held fixed (the paper's plug-charger-in): the 7-D controller
-# action is formed by appending a constant gripper command, see `FixedGripper` in maniskill.py.
-FIXED_GRIPPER_SUFFIX = "+fixed_gripper"
-CONTROL_MODE_GROUPS["pd_ee_delta_pose" + FIXED_GRIPPER_SUFFIX] = ActionGroups(pos=(0, 1, 2), rot=(3, 4, 5), grip=())
+    # The 6-D pose mode with the gripper held fixed (the paper's plug-charger-in).
+    "pd_ee_delta_pose" + FIXED_GRIPPER_SUFFIX: ActionGroups(pos=(0, 1, 2), rot=(3, 4, 5), grip=()),
+})  # fmt: skip
 
 
 def action_groups(control_mode: str) -> ActionGroups:

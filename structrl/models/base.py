@@ -8,13 +8,17 @@ A model exposes
   0-d time for the whole batch (an adapter that needs rows can `t.expand(B)`), training passes
   a time per row;
 - `chunk_size`, `action_dim`, `action_groups`, `hidden_dim`, and `context_dim` (the width of
-  `pooled(ctx)`, read by value heads and critics).
+  `pooled(ctx)`, read by value heads and critics);
+- `image_size`: the side of the square RGB images `encode` reads (None: it reads the state only);
+- `config`: the family's config (a frozen dataclass with `to_dict()`), from which the model
+  registry (`structrl.models.registry`) builds the model again; checkpoints store it.
 """
 
 from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -51,6 +55,8 @@ class FlowModel(nn.Module, abc.ABC):
     hidden_dim: int
     context_dim: int
     action_groups: ActionGroups
+    image_size: int | None = None
+    config: Any
 
     @abc.abstractmethod
     def encode(self, obs: Observation) -> torch.Tensor:

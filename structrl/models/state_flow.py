@@ -1,5 +1,7 @@
 """A small flow decoder: a transformer over the C chunk positions, conditioned on the
-observation context tokens and on the flow time t (adaptive layer-norm modulation)."""
+observation context tokens and on the flow time t (adaptive layer-norm modulation).
+
+Model family "transformer_flow" of the model registry (`structrl.models.registry`)."""
 
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from structrl.models.vision import ImageEncoder
 
 @dataclass(frozen=True)
 class FlowModelConfig:
-    """Architecture of `TransformerFlow`; saved with every checkpoint."""
+    """Architecture of `TransformerFlow` (model family "transformer_flow"); saved with every checkpoint."""
 
     state_dim: int
     action_dim: int
@@ -96,6 +98,7 @@ class TransformerFlow(FlowModel):
         self.action_dim = config.action_dim
         self.hidden_dim = w
         self.context_dim = w
+        self.image_size = config.image_size if config.use_rgb else None
         self.action_groups = config.action_groups
         if self.action_groups.action_dim != config.action_dim:
             raise ValueError(f"action groups cover {self.action_groups.action_dim} dims, model has {config.action_dim}")
@@ -140,17 +143,3 @@ class TransformerFlow(FlowModel):
         h = self.norm_out(x[:, -c:])
         return self.action_out(h), h
 
-
-def build_model(config: FlowModelConfig) -> TransformerFlow:
-    return TransformerFlow(config)
-
-
-def model_config_for(obs: Observation, action_groups: ActionGroups, **overrides) -> FlowModelConfig:
-    """A config sized for `obs` and the action groups, with optional architecture overrides."""
-    return FlowModelConfig(
-        state_dim=obs.state.shape[-1],
-        action_dim=action_groups.action_dim,
-        groups=action_groups.to_dict(),
-        use_rgb=obs.rgb is not None,
-        **overrides,
-    )

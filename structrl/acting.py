@@ -1,0 +1,94 @@
+"""The one act path of a flow policy: normalise the observation, encode it, sample, unnormalise.
+
+`act` is used by `Agent.act` (rollouts and evaluation), `FlowPolicy.act` (the deterministic
+policy of an SFT checkpoint) and the inference server's engine (one call per batch of requests).
+What samples the chunk is an exploration scheme, or `EulerODE` for the noise-free policy: both
+draw x1 first from the generator, so an `EulerODE` chunk equals any scheme's chunk with
+explore=False from the same generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from structrl.data.normalize import NormStats
+from structrl.exploration import Sampled
+from structrl.flow import euler_sample
+from structrl.models.base import FlowModel, Observation
+from structrl.rng import Generator
+
+
+class Sampler(Protocol):
+    """What `act` samples with: an `ExplorationScheme`, or `EulerODE`."""
+
+    def sample(
+        self, model: FlowModel, ctx: torch.Tensor, generator: Generator = None, *, explore: bool = True
+    ) -> Sampled: ...
+
+
+@dataclass(frozen=True)
+class EulerODE:
+    """The noise-free policy: the Euler ODE from x1 ~ N(0, I) to the clean chunk
+    (`flow.euler_sample`). Its record stores x1 as the latent; nothing in it is random but x1."""
+
+    denoise_steps: int
+
+    def sample(self, model: FlowModel, ctx: torch.Tensor, generator: Generator = None, *, explore: bool = False):
+        if explore:
+            raise ValueError("the Euler ODE draws no noise to explore with; use an exploration scheme")
+        trace = euler_sample(model, ctx, self.denoise_steps, generator=generator)
+        x0, b = trace.x0, ctx.shape[0]
+        return Sampled(action=x0, clean=x0, latent=trace.states[0],
+                       latent_index=torch.zeros(b, dtype=torch.long, device=ctx.device),
+                       log_prob=torch.zeros(b, device=ctx.device), sigma=torch.zeros_like(x0))  # fmt: skip
+
+
+def model_input(stats: NormStats, obs: dict[str, np.ndarray], device: torch.device | str) -> Observation:
+    """A numpy env observation ([N, S] state, optional [N, H, W, 3] uint8 rgb) as model input."""
+    state = obs["state"]
+    if state.shape[-1] != stats.obs_dim:
+        raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {stats.obs_dim}")
+    rgb = obs.get("rgb")
+    return Observation(
+        state=torch.from_numpy(stats.normalize_obs(state)).to(device),
+        rgb=None if rgb is None else torch.from_numpy(rgb).to(device),
+    )
+
+
+@dataclass
+class Acted:
+    """Chunks for a batch of observations: the sampler's record in the policy's action space and
+    the executed and noise-free chunks in env units."""
+
+    sampled: Sampled  # [N, ...] tensors on the model's device
+    stats: NormStats
+
+    @cached_property
+    def action(self) -> np.ndarray:
+        """[N, C, D] executed chunk in env units (unclipped)."""
+        return self.stats.unnormalize_action(self.sampled.action.cpu().numpy())
+
+    @cached_property
+    def clean(self) -> np.ndarray:
+        """[N, C, D] the noise-free chunk in env units."""
+        return self.stats.unnormalize_action(self.sampled.clean.cpu().numpy())
+
+
+def act(
+    model: FlowModel,
+    stats: NormStats,
+    sampler: Sampler,
+    obs: dict[str, np.ndarray],
+    *,
+    generator: Generator = None,
+    explore: bool = True,
+    device: torch.device | str = "cpu",
+) -> Acted:
+    """encode -> sample -> unnormalise for a numpy observation batch (the caller sets grad mode)."""
+    ctx = model.encode(model_input(stats, obs, device))
+    return Acted(sampler.sample(model, ctx, generator, explore=explore), stats)
