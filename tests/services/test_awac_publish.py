@@ -1,4 +1,4 @@
-"""The AWAC learner through Redis faults: a commit whose reply is lost, and an outage.
+"""The AWAC learner's weight versions: at start, after a commit whose reply is lost, in an outage.
 
 A loopback TCP proxy sits between the learner's client and a real redis-server and forwards
 bytes both ways. Armed, it forwards the weight store's commit (the EVALSHA that writes
@@ -21,10 +21,11 @@ import torch
 
 from services.learner.awac import AWACLearnerConfig, AWACService
 from services.store import ReplayBuffer, WeightStore, connect
+from structrl.agent import ExplorationSpec
 from structrl.checkpoint import PolicyConfig, save_checkpoint
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import action_groups
-from structrl.learners.awac import AWACUpdateConfig
+from structrl.learners.awac import AWACUpdateConfig, t1_agent
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 S, C, D = 10, 5, 7
@@ -189,3 +190,20 @@ def test_awac_waits_out_a_redis_outage_operation_by_operation(checkpoint, tmp_pa
     assert service.learner.critic_updates == 6 and service.version == 4
     assert WeightStore(redis_client, "out").versions() == [1, 2, 3, 4]
     through_proxy.close()
+
+
+def test_a_starting_awac_learner_publishes_its_own_weights_after_a_gone_learners_versions(
+    checkpoint, tmp_path, redis_client
+):
+    """A store holding versions of a learner this one cannot resume (no checkpoint here): the
+    new learner's weights follow them, so the server acts with the learner's weights."""
+    other = t1_agent(checkpoint, ExplorationSpec("structrl", 0.1))
+    torch.nn.init.normal_(next(other.model.parameters()))
+    store = WeightStore(redis_client, "gone")
+    store.publish(other.tensors(), config=other.config_dict(), version=5)
+    cfg = AWACLearnerConfig(checkpoint=checkpoint, run_dir=str(tmp_path), awac=AWACUpdateConfig(critic_hidden=32),
+                            metrics_port=None)  # fmt: skip
+    service = AWACService(cfg, client=redis_client, run_id="gone", replay="gone", capacity=100)
+    assert service.resumed_from is None and service.version == 6 and store.latest_version() == 6
+    _, published, _ = store.load()
+    assert all(torch.equal(published[k], v) for k, v in service.learner.agent.tensors().items())
