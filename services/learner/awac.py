@@ -23,7 +23,6 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import redis
@@ -40,7 +39,7 @@ log = logging.getLogger("structrl.awac")
 @dataclass(frozen=True)
 class AWACLearnerConfig:
     checkpoint: str  # the SFT checkpoint to start from (decoded with T = 1)
-    run_dir: str
+    run_dir: str  # checkpoints go to <run_dir>/checkpoints, where a restart resumes from
     exploration: ExplorationSpec = field(default_factory=lambda: ExplorationSpec("structrl", 0.1))
     awac: AWACUpdateConfig = field(default_factory=AWACUpdateConfig)
     batch_size: int = 256
@@ -63,13 +62,9 @@ class AWACLearnerConfig:
         if self.critic_warmup < 0 or self.min_transitions < 1:
             raise ValueError("critic_warmup must be >= 0 and min_transitions >= 1")
 
-    @property
-    def checkpoint_dir(self) -> Path:
-        return Path(self.run_dir) / "checkpoints"
-
 
 class AWACService:
-    """The learner process: replay -> updates at the configured UTD -> weight store, checkpoints."""
+    """Replay -> updates at the configured UTD -> weight store, checkpoints (see the module docstring)."""
 
     def __init__(self, cfg: AWACLearnerConfig, *, client: redis.Redis, run_id: str, replay: str, capacity: int) -> None:
         self.cfg = cfg

@@ -14,7 +14,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from functools import partial
-from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +29,7 @@ from structrl.segment import Segment
 @dataclass(frozen=True)
 class PPOLearnerConfig:
     checkpoint: str  # the SFT checkpoint to start from
-    run_dir: str
+    run_dir: str  # checkpoints go to <run_dir>/checkpoints, where a restart resumes from
     exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     segments_per_update: int = 4
@@ -43,12 +42,10 @@ class PPOLearnerConfig:
     seed: int = 0
     metrics_port: int | None = 0
 
-    @property
-    def checkpoint_dir(self) -> Path:
-        return Path(self.run_dir) / "checkpoints"
-
 
 class PPOLearnerService:
+    """Rollout queue -> PPO updates -> weight store, checkpoints on request (see the module docstring)."""
+
     def __init__(self, cfg: PPOLearnerConfig, *, redis_url: str, run_id: str) -> None:
         init_process(torch_threads=cfg.torch_threads)  # the Ray actor's process starts here
         self.cfg = cfg
