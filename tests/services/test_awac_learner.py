@@ -58,18 +58,58 @@ def test_awac_needs_t1_decoding(checkpoint, tmp_path):
 
 
 def test_the_critic_fits_and_the_actor_moves_toward_high_advantage_chunks(checkpoint, tmp_path):
-    rng = np.random.default_rng(0)
-    batch = _transitions(rng, 256)
-    learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), UPDATE)
-    before = {k: v.clone() for k, v in learner.agent.model.state_dict().items()}
-    first = learner.update(batch, actor=False)
-    for _ in range(150):
-        last = learner.update(batch, actor=False)
-    assert last["loss_q"] < 0.5 * first["loss_q"]
-    assert all(torch.equal(before[k], v) for k, v in learner.agent.model.state_dict().items())  # critic only
-    out = learner.update(batch, actor=True)
-    assert np.isfinite(out["loss_actor"]) and out["weight_max"] <= np.exp(3.0) + 1e-4
-    assert not all(torch.equal(before[k], v) for k, v in learner.agent.model.state_dict().items())
+    """The replay holds the policy's own T = 1 chunks (decoded from their stored x1, plus its noise);
+    a chunk is rewarded when its first action is above the batch median. After the critic has
+    fitted, actor updates raise the log-prob of the rewarded (high-advantage) chunks against the
+    others. The control is a learner from the same weights on the same chunks with the rewards
+    swapped: with the weights of AWAC the two move apart, with uniform weights they would not."""
+    from structrl.exploration import Sampled
+    from structrl.models.base import Observation
+
+    f32 = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    batch = _transitions(np.random.default_rng(0), 256)
+    policy = t1_agent(checkpoint, ExplorationSpec("structrl", 0.1))
+    obs = Observation(state=f32(policy.stats.normalize_obs(batch["obs_state"])))
+    with torch.no_grad():
+        own = policy.scheme.sample(policy.model, policy.model.encode(obs), torch.Generator().manual_seed(0))
+    batch["action"] = policy.stats.unnormalize_action(own.action.numpy())
+    batch["latent"] = own.latent.numpy()
+    first_action = batch["action"][:, 0, 0]
+    rewarded = torch.as_tensor(first_action > np.median(first_action))
+    batch["rewards"] = np.zeros_like(batch["rewards"])
+    batch["rewards"][:, 0] = rewarded.numpy()
+    swapped = {**batch, "rewards": np.zeros_like(batch["rewards"])}
+    swapped["rewards"][:, 0] = ~rewarded.numpy()
+
+    def gap(agent) -> float:
+        """mean log pi(stored chunk | obs, x1) of the rewarded chunks minus that of the others."""
+        action = f32(agent.stats.normalize_action(batch["action"]))
+        n = action.shape[0]
+        stored = Sampled(action=action, clean=action, latent=f32(batch["latent"]),
+                         latent_index=torch.zeros(n, dtype=torch.long), log_prob=torch.zeros(n),
+                         sigma=torch.zeros_like(action))  # fmt: skip
+        with torch.no_grad():
+            lp = agent.scheme.log_prob(agent.model, agent.model.encode(obs), stored)
+        return float(lp[rewarded].mean() - lp[~rewarded].mean())
+
+    starts, moved = {}, {}
+    for name, data in (("rewarded", batch), ("swapped", swapped)):
+        torch.manual_seed(0)  # both learners start from the same weights
+        learner = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), UPDATE)
+        before = {k: v.clone() for k, v in learner.agent.model.state_dict().items()}
+        first = learner.update(data, actor=False)
+        for _ in range(150):
+            last = learner.update(data, actor=False)
+        assert last["loss_q"] < 0.5 * first["loss_q"]
+        assert all(torch.equal(before[k], v) for k, v in learner.agent.model.state_dict().items())  # critic only
+        starts[name] = gap(learner.agent)
+        for _ in range(50):
+            out = learner.update(data, actor=True)
+            assert np.isfinite(out["loss_actor"]) and out["weight_max"] <= np.exp(3.0) + 1e-4
+        moved[name] = gap(learner.agent) - starts[name]
+    assert starts["rewarded"] == starts["swapped"]
+    # uniform weights move both by the same +0.005 nats; AWAC's by about +0.13 and -0.10
+    assert moved["rewarded"] > 0.04 and moved["swapped"] < -0.04, moved
 
 
 def test_training_state_round_trips_to_bit_identical_updates(checkpoint, tmp_path):
