@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from structrl.acting import Acted, act
+from structrl.acting import act
 from structrl.checkpoint import Checkpoint, PolicyConfig, load_checkpoint, load_weights_strict, save_checkpoint
 from structrl.data.normalize import NormStats
 from structrl.exploration import ExplorationScheme, Sampled, make_scheme
@@ -113,15 +113,11 @@ class Agent(nn.Module):
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def acted(self, obs: dict[str, np.ndarray], *, generator=None, explore: bool = True) -> Acted:
-        """The act path (`structrl.acting.act`) with this agent's scheme."""
-        return act(self.model, self.stats, self.scheme, obs, generator=generator, explore=explore,
-                   device=self._device())  # fmt: skip
-
     @torch.no_grad()
     def act(
         self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None, explore: bool = True
     ) -> tuple[np.ndarray, Sampled]:
-        """(chunk [N, C, D] in env units, the Sampled record in the policy's action space)."""
-        out = self.acted(obs, generator=generator, explore=explore)
+        """(chunk [N, C, D] in env units, the Sampled record in the policy's action space), by the
+        act path (`structrl.acting.act`) with this agent's scheme."""
+        out = act(self.model, self.stats, self.scheme, obs, generator=generator, explore=explore, device=self._device())
         return out.action, out.sampled

@@ -149,6 +149,23 @@ def test_random_depth_groups_mixed_batches():
     torch.testing.assert_close(lp, mixed.log_prob, rtol=1e-5, atol=1e-4)
 
 
+def test_per_group_puts_each_groups_rows_back_in_order():
+    from structrl.exploration.base import per_group
+
+    keys = torch.tensor([2, 0, 2, 1, 0])
+    x = torch.arange(5.0)[:, None] * torch.ones(5, 3)
+
+    def fn(key, rows):  # a row's output: its own value times its key, and the group's size
+        part = x if rows is None else x[rows]
+        return part * key, torch.full((len(part),), float(len(part)))
+
+    scaled, size = per_group(keys, fn)
+    torch.testing.assert_close(scaled, x * keys[:, None].float())  # the slow reference: row by row
+    torch.testing.assert_close(size, torch.tensor([2.0, 2, 2, 1, 2]))
+    whole = per_group(torch.full((5,), 3), lambda key, rows: (x if rows is None else x[rows],))
+    assert whole[0] is x  # one group: the batch as it is, no copy
+
+
 def reference_sde(x, v, t, t_next, a):
     """FACTS.md's Flow-SDE transition written out independently."""
     delta = t - t_next

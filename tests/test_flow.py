@@ -76,6 +76,19 @@ def test_replay_from_a_stored_state_reproduces_the_tail():
     assert full.hidden.shape == (2, 4, 32)
 
 
+def test_an_integration_stopped_early_is_the_prefix_of_the_full_one():
+    model = TransformerFlow(FlowModelConfig(state_dim=5, action_dim=3, chunk_size=4, width=32, depth=1, heads=2))
+    ctx = model.encode(Observation(state=torch.randn(2, 5)))
+    full = euler_sample(model, ctx, 5, generator=torch.Generator().manual_seed(2))
+    for start, stop in ((0, 1), (0, 3), (1, 4), (2, 5)):
+        part = euler_integrate(model, ctx, full.states[start], 5, start_step=start, stop_step=stop)
+        assert part.times == full.times[start : stop + 1] and len(part.states) == stop - start + 1
+        for x, y in zip(part.states, full.states[start : stop + 1], strict=True):
+            torch.testing.assert_close(x, y, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="start_step < stop_step"):
+        euler_integrate(model, ctx, full.states[0], 5, start_step=2, stop_step=2)
+
+
 def test_sampler_is_deterministic_given_x1():
     model = TransformerFlow(FlowModelConfig(state_dim=5, action_dim=3, chunk_size=4, width=32, depth=1, heads=2))
     ctx = model.encode(Observation(state=torch.randn(2, 5)))

@@ -10,13 +10,16 @@ from torch.distributions import MultivariateNormal, Normal
 
 from structrl.envs.groups import action_groups
 from structrl.noise import (
+    GaussianLaw,
     GaussianNoise,
     RegularizerWeights,
+    StructuredLaw,
     StructuredNoiseConfig,
     StructuredNoiseHead,
     ar1_filter,
     ar1_sample,
     ar1_whiten,
+    gaussian_entropy,
     gaussian_log_prob,
     noise_regularizer,
     structured_entropy,
@@ -165,3 +168,44 @@ def test_gaussian_noise_module():
     assert list(fixed.parameters()) == []
     torch.testing.assert_close(fixed(torch.zeros(2, 5, 3)), torch.full((2, 5, 7), 0.3))
     assert len(list(GaussianNoise(7, 0.3, learnable=True).parameters())) == 1
+
+
+def test_gaussian_entropy_equals_the_normal_distributions():
+    sigma = torch.rand(3, 5, 7, generator=torch.Generator().manual_seed(2), dtype=torch.float64) + 0.05
+    ref = Normal(torch.zeros_like(sigma), sigma).entropy().sum(dim=(1, 2))
+    torch.testing.assert_close(gaussian_entropy(sigma), ref)
+
+
+def test_the_laws_draw_and_score_like_their_references():
+    """Each law's log_prob and entropy against torch.distributions, and its draw against the
+    pure function with the same generator (so a scheme's draws do not depend on which law it calls)."""
+    g = torch.Generator().manual_seed(4)
+    sigma = torch.rand(2, 4, 3, generator=g, dtype=torch.float64) * 0.5 + 0.05
+    rho = torch.tensor([0.9, 0.3, 0.0], dtype=torch.float64)
+    delta = torch.randn(2, 4, 3, generator=g, dtype=torch.float64) * 0.2
+    gauss, struct = GaussianLaw(sigma), StructuredLaw(sigma, rho)
+    torch.testing.assert_close(gauss.log_prob(delta), Normal(0.0, sigma).log_prob(delta).sum(dim=(1, 2)))
+    torch.testing.assert_close(gauss.entropy(), Normal(0.0, sigma).entropy().sum(dim=(1, 2)))
+    for i in range(2):
+        mvn = MultivariateNormal(torch.zeros(12, dtype=torch.float64), reference_covariance(sigma[i], rho))
+        assert struct.log_prob(delta)[i].item() == pytest.approx(mvn.log_prob(delta[i].reshape(-1)).item(), rel=1e-9)
+        assert struct.entropy()[i].item() == pytest.approx(mvn.entropy().item(), rel=1e-9)
+    seeded = lambda: torch.Generator().manual_seed(9)  # noqa: E731
+    zeta = torch.randn(2, 4, 3, generator=seeded(), dtype=sigma.dtype)
+    torch.testing.assert_close(gauss.draw(seeded()), sigma * zeta)
+    torch.testing.assert_close(struct.draw(seeded()), ar1_sample(sigma, rho, seeded()))
+    assert struct.rho is rho and gauss.rho is None
+
+
+def test_the_heads_give_the_laws_of_their_parameters():
+    groups = action_groups("pd_ee_delta_pose")
+    head = StructuredNoiseHead(16, groups, StructuredNoiseConfig(sigma_base=0.2))
+    h = torch.randn(3, 5, 16)
+    sigma, rho = head(h)
+    law = head.law(h)
+    torch.testing.assert_close(law.sigma, sigma)
+    torch.testing.assert_close(law.rho, rho)
+    torch.testing.assert_close(head.law(h, scale=0.5).sigma, sigma / 0.2 * 0.5)  # in-chain: the step's own std
+    gauss = GaussianNoise(7, 0.3).law(h)
+    assert isinstance(gauss, GaussianLaw)
+    torch.testing.assert_close(gauss.sigma, torch.full((3, 5, 7), 0.3))
