@@ -78,6 +78,68 @@ def test_ppo_loss_matches_a_slow_loop():
     assert out["clip_fraction"].item() == pytest.approx(((ratio - 1).abs() > 0.2).double().mean().item())
 
 
+def slow_normalise(adv):
+    """(A - mean) / (std + 1e-8) with the sample (n - 1) standard deviation, one element at a time."""
+    xs = [a.item() for a in adv]
+    mean = sum(xs) / len(xs)
+    std = (sum((x - mean) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5
+    return torch.tensor([(x - mean) / (std + 1e-8) for x in xs], dtype=torch.float64)
+
+
+def _loss_inputs(seed, b=64):
+    g = torch.Generator().manual_seed(seed)
+    old = torch.randn(b, generator=g, dtype=torch.float64)
+    logp = old + 0.3 * torch.randn(b, generator=g, dtype=torch.float64)
+    adv = 3.0 + 5.0 * torch.randn(b, generator=g, dtype=torch.float64)  # mean 3, std 5: far from normalised
+    v, old_v, ret = (torch.randn(b, generator=g, dtype=torch.float64) for _ in range(3))
+    return logp, old, adv, v, old_v, ret
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_ppo_loss_with_normalised_advantages_matches_a_slow_loop(seed):
+    logp, old, adv, v, old_v, ret = _loss_inputs(seed)
+    logp.requires_grad_(True)
+    cfg = PPOLossConfig(clip=0.2, value_clip=0.2, value_coef=0.5, normalize_advantages=True)
+    out = ppo_loss(logp, old, adv, v, old_v, ret, cfg)
+    norm = slow_normalise(adv)
+    pol, val, tot = slow_ppo(logp.detach(), old, norm, v, old_v, ret, 0.2, 0.2, 0.5)
+    assert out["loss_policy"].item() == pytest.approx(pol)
+    assert out["loss_value"].item() == pytest.approx(val)
+    assert out["loss"].item() == pytest.approx(tot)
+    # the raw advantages give another surrogate: normalisation is what the loss above depends on
+    assert slow_ppo(logp.detach(), old, adv, v, old_v, ret, 0.2, 0.2, 0.5)[0] != pytest.approx(pol)
+    # closed-form gradient of the surrogate in log pi: -r A_hat / B where the unclipped term is the
+    # minimum, 0 where the clipped (constant) term is
+    out["loss_policy"].backward()
+    r = torch.exp(logp.detach() - old)
+    clipped = ((norm > 0) & (r > 1.2)) | ((norm < 0) & (r < 0.8))
+    ref_grad = torch.where(clipped, torch.zeros_like(r), -r * norm / len(r))
+    torch.testing.assert_close(logp.grad, ref_grad)
+    # a single chunk has no spread to normalise by: its advantage is used as it is
+    one = ppo_loss(logp[:1].detach(), old[:1], adv[:1], v[:1], old_v[:1], ret[:1], cfg)
+    assert one["loss_policy"].item() == pytest.approx(slow_ppo(logp[:1].detach(), old[:1], adv[:1], v[:1],
+                                                               old_v[:1], ret[:1], 0.2, 0.2, 0.5)[0])  # fmt: skip
+
+
+def test_ppo_loss_entropy_term_matches_a_slow_loop():
+    logp, old, adv, v, old_v, ret = _loss_inputs(7)
+    g = torch.Generator().manual_seed(8)
+    entropy = (2.0 + torch.randn(len(logp), generator=g, dtype=torch.float64)).requires_grad_(True)
+    cfg = PPOLossConfig(clip=0.2, value_clip=None, value_coef=0.5, entropy_coef=0.01, normalize_advantages=False)
+    out = ppo_loss(logp, old, adv, v, old_v, ret, cfg, entropy=entropy)
+    pol, val, _ = slow_ppo(logp, old, adv, v, old_v, ret, 0.2, float("inf"), 0.5)  # no value clip
+    mean_entropy = sum(e.item() for e in entropy) / len(entropy)
+    assert out["loss_entropy"].item() == pytest.approx(-mean_entropy)
+    assert out["entropy"].item() == pytest.approx(mean_entropy)
+    assert out["loss"].item() == pytest.approx(pol + 0.5 * val - 0.01 * mean_entropy)
+    # a bonus: descending the loss raises every sample's entropy, each by coef / B
+    out["loss"].backward()
+    torch.testing.assert_close(entropy.grad, torch.full_like(entropy, -0.01 / len(entropy)))
+    # without entropies the term is 0 and the loss is the rest
+    plain = ppo_loss(logp, old, adv, v, old_v, ret, cfg)
+    assert plain["loss_entropy"].item() == 0 and plain["loss"].item() == pytest.approx(pol + 0.5 * val)
+
+
 def test_ppo_loss_at_the_rollout_policy():
     # ratio 1: the surrogate is -mean(normalised advantage) = 0, KL 0, nothing clipped
     lp = torch.randn(10)
