@@ -17,11 +17,12 @@ from __future__ import annotations
 import json
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import httpx
 import numpy as np
 
+from structrl.api import ActResult  # the /act answer, described in one place
 from structrl.backoff import Backoff
 from structrl.wire import jsonable, packb, unpackb
 
@@ -44,32 +45,6 @@ class PolicyServerError(RuntimeError):
         self.status = status
         self.detail = detail
         self.field = field
-
-
-@dataclass
-class ActResult:
-    """One /act answer. Arrays carry a leading batch axis when the request had one."""
-
-    action: np.ndarray  # [C, D] executed chunk, env units (clip to the robot's limits before use)
-    clean_action: np.ndarray  # [C, D] the noise-free chunk
-    latent: np.ndarray  # [C, D] replay state x_{t_n}, in the policy's action space
-    latent_index: int | np.ndarray
-    log_prob: float | np.ndarray
-    policy_version: int
-    server_timing: dict = field(default_factory=dict)
-    extras: dict = field(default_factory=dict)  # target / chain for in-chain schemes
-
-    @classmethod
-    def from_payload(cls, p: dict) -> ActResult:
-        arr = lambda x: np.asarray(x, dtype=np.float32)  # noqa: E731
-        batched = np.ndim(p["action"]) == 3
-        return cls(
-            action=arr(p["action"]), clean_action=arr(p["clean_action"]), latent=arr(p["latent"]),
-            latent_index=np.asarray(p["latent_index"], np.int64) if batched else int(p["latent_index"]),
-            log_prob=arr(p["log_prob"]) if batched else float(p["log_prob"]),
-            policy_version=int(p["policy_version"]), server_timing=p.get("server_timing", {}),
-            extras={k: arr(p[k]) for k in ("target", "chain") if k in p},
-        )  # fmt: skip
 
 
 class _Codec:

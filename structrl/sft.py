@@ -28,7 +28,8 @@ from structrl.checkpoint import (
 from structrl.data.dataset import load_demos, make_chunk_batch
 from structrl.flow import flow_matching_loss, sample_flow_time
 from structrl.models.base import Observation
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+from structrl.models.registry import build_model
+from structrl.models.state_flow import FlowModelConfig
 from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, save_as_latest
 
 
@@ -107,6 +108,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     chunks = torch.from_numpy(batch.chunks)
     pad = torch.from_numpy(batch.pad_mask)
 
+    family = "transformer_flow"  # the decoder ModelSize sizes
     model_cfg = FlowModelConfig(
         state_dim=obs.shape[-1],
         action_dim=chunks.shape[-1],
@@ -118,7 +120,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     )
     policy_cfg = PolicyConfig(task=demos.task, control_mode=demos.control_mode, denoise_steps=cfg.denoise_steps)
     torch.manual_seed(cfg.seed)
-    model = TransformerFlow(model_cfg)
+    model = build_model(family, model_cfg)
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
@@ -126,9 +128,10 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
     if latest is not None:
         ckpt = load_checkpoint(latest)
-        if ckpt.model_config != model_cfg:
+        if ckpt.family != family or ckpt.model_config != model_cfg:
             raise CheckpointError(
-                f"cannot resume from {latest}: its model config {ckpt.model_config} differs from this run's {model_cfg}"
+                f"cannot resume from {latest}: its model config {ckpt.family} {ckpt.model_config} differs from "
+                f"this run's {family} {model_cfg}"
             )
         load_weights_strict(model, ckpt.weights, source=str(latest))
         state = load_train_state(latest)
