@@ -413,14 +413,19 @@ def test_metrics_parse_and_policy_metadata_and_openapi_describe_the_policy(check
     with served(redis_url, checkpoint=checkpoint) as url:
         c = PolicyClient(url)
         c.act(np.zeros(S))
+        answer = httpx.post(url + "/act", json={"observation": {"state": [0.0] * S}, "request_id": "r"}).json()
         c.send_transitions(_transitions(np.random.default_rng(7), 2))
         info = c.policy()
         spec = httpx.get(url + "/openapi.json").json()
         m = _metrics(url)
     assert info["chunk_size"] == C and info["action_dim"] == D and info["obs_dim"] == S and info["version"] == 0
     assert info["groups"] == {"pos": [0, 1, 2], "rot": [3, 4, 5], "grip": [6]}
-    assert info["exploration"]["scheme"] == "structrl"
+    assert info["exploration"]["method"] == "structrl"
     body = spec["paths"]["/act"]["post"]["requestBody"]["content"]
+    # the /act answer as served is the one the OpenAPI text describes: every field, nothing else
+    response = spec["paths"]["/act"]["post"]["responses"]["200"]["content"]["application/json"]["schema"]
+    assert set(answer) <= set(response["properties"]) and set(response["required"]) <= set(answer)
+    assert set(response["properties"]) - set(answer) == {"target", "chain"}  # in-chain methods only
     assert len(body["application/json"]["example"]["observation"]["state"]) == S and "application/msgpack" in body
     assert "transition_id" in spec["paths"]["/transitions"]["post"]["requestBody"]["content"]["application/json"][
         "schema"]["properties"]  # fmt: skip
