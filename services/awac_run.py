@@ -31,7 +31,7 @@ class AWACCmd:
 
     checkpoint: str  # SFT checkpoint to adapt (decoded with T = 1)
     run: str = "awac"
-    method: str = "structrl"  # structrl or gaussian (action-space noise)
+    method: str = "structrl"  # an action-space method (`structrl.exploration.action_space_methods()`)
     sigma: float = 0.1
     replay: str | None = None  # replay buffer prefix; default: the run id (as `structrl serve --run`)
     replay_capacity: int = 200_000
@@ -58,8 +58,11 @@ class AWACCmd:
         check_name("--run", self.run)
         if self.replay is not None:
             check_name("--replay", self.replay)
-        if self.method not in ("structrl", "gaussian"):
-            raise ValueError(f"--method must be structrl or gaussian (action-space noise), got {self.method!r}")
+        from structrl.exploration import action_space_methods
+
+        if self.method not in action_space_methods():
+            known = ", ".join(action_space_methods())
+            raise ValueError(f"--method must be an action-space method ({known}), got {self.method!r}")
         if not is_checkpoint(self.checkpoint):
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
 
