@@ -14,7 +14,7 @@ import logging
 import os
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from services.process import init_process
@@ -25,44 +25,72 @@ from structrl.checkpoint import is_checkpoint
 log = logging.getLogger("structrl.awac")
 
 
-@dataclass(frozen=True)
-class AWACCmd:
-    """Off-policy AWAC on a robot's transitions (Redis replay), publishing weights for `structrl serve --run`."""
+@dataclass(frozen=True, kw_only=True)
+class AWACOptions:
+    """How the AWAC learner learns: exploration, update schedule, optimisers, process settings.
 
-    checkpoint: str  # SFT checkpoint to adapt (decoded with T = 1)
-    run: str = "awac"
+    Declared once for `structrl awac` (AWACRunConfig derives from it) and `structrl stack up`
+    (which nests it and starts the learner with `to_argv()`).
+    """
+
     method: str = "structrl"  # an action-space method (`structrl.exploration.action_space_methods()`)
     sigma: float = 0.1
-    replay: str | None = None  # replay buffer prefix; default: the run id (as `structrl serve --run`)
     replay_capacity: int = 200_000
-    utd: float = 1.0
+    utd: float = 1.0  # critic updates per online transition ingested
     batch_size: int = 256
-    critic_warmup: int = 200
-    publish_every: int = 25
-    checkpoint_every: int = 500
+    critic_warmup: int = 200  # critic updates before the first actor update
+    publish_every: int = 25  # actor updates between published weight versions
+    checkpoint_every: int = 500  # critic updates between checkpoints
     keep_versions: int | None = 20  # weight versions kept in Redis; None: every one
     actor_lr: float = 3e-5
     critic_lr: float = 3e-4
     gamma: float = 0.99
-    max_updates: int | None = None
-    duration_s: float | None = None
-    out_dir: str = "runs/awac"
-    redis_url: str | None = None  # default: $REDIS_URL (the server's Redis)
-    metrics_port: int | None = 0  # 0: a free port; None: no metrics endpoint
     device: str = "auto"
     torch_threads: int = 1
     seed: int = 0
     log_every: int = 50
 
     def __post_init__(self) -> None:
-        check_name("--run", self.run)
-        if self.replay is not None:
-            check_name("--replay", self.replay)
         from structrl.exploration import action_space_methods
 
         if self.method not in action_space_methods():
             known = ", ".join(action_space_methods())
             raise ValueError(f"--method must be an action-space method ({known}), got {self.method!r}")
+
+    def to_argv(self) -> list[str]:
+        """These options as `structrl awac` flags, the ones set away from their defaults (for the
+        rest the learner's defaults are these same ones)."""
+        argv: list[str] = []
+        for f in fields(AWACOptions):
+            value = getattr(self, f.name)
+            if value == f.default:
+                continue
+            flag = "--" + f.name.replace("_", "-")
+            if isinstance(value, bool):
+                argv.append(flag if value else "--no-" + flag.removeprefix("--"))
+            else:
+                argv += [flag, str(value)]  # str(None) == "None", which tyro reads back as None
+        return argv
+
+
+@dataclass(frozen=True, kw_only=True)
+class AWACRunConfig(AWACOptions):
+    """Off-policy AWAC on a robot's transitions (Redis replay), publishing weights for `structrl serve --run`."""
+
+    checkpoint: str  # SFT checkpoint to adapt (decoded with T = 1)
+    run: str = "awac"
+    replay: str | None = None  # replay buffer prefix; default: the run id (as `structrl serve --run`)
+    max_updates: int | None = None
+    duration_s: float | None = None
+    out_dir: str = "runs/awac"
+    redis_url: str | None = None  # default: $REDIS_URL (the server's Redis)
+    metrics_port: int | None = 0  # 0: a free port; None: no metrics endpoint
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_name("--run", self.run)
+        if self.replay is not None:
+            check_name("--replay", self.replay)
         if not is_checkpoint(self.checkpoint):
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
 
@@ -71,7 +99,7 @@ class AWACCmd:
         return Path(self.out_dir) / self.run
 
 
-def run_awac(cmd: AWACCmd) -> dict:
+def run_awac(cmd: AWACRunConfig) -> dict:
     from services.learner.awac import AWACLearnerConfig, AWACService
     from structrl.agent import ExplorationSpec
     from structrl.algos.awac import AWACConfig

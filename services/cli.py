@@ -1,29 +1,56 @@
 """The `structrl` command: the composition root that wires config to objects.
 
-Subcommands: demos, sft, eval, quickstart. Each validates its arguments before any work
-starts and reports progress on the terminal; results go to files whose paths it prints.
+Every subcommand is a function below whose one argument, a frozen config dataclass, gives its
+flags; tyro builds each subcommand's parser and help from it:
+
+  demos, sft, eval, dilution     demonstrations, few-shot SFT, evaluation, the dilution study
+  train, plot, quickstart        PPO fine-tuning with Ray and Redis, learning curves, all of these in a row
+  serve, client-demo, robot-sim  the inference server, and two clients that drive episodes through it
+  awac                           the off-policy AWAC learner on a robot's transitions
+  stack up|down|status|restart   redis, the AWAC learner, the inference server and Prometheus as native processes
+
+Configs validate in `__post_init__` and inputs (demos, checkpoints) are checked when they are
+opened, before any work: a ValueError from either is reported as one line, `structrl <cmd>:
+error: <message>`, with exit status 2 (STRUCTRL_DEBUG=1 raises it instead). Progress goes to the
+terminal; results go to files whose paths are printed.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, TypeVar
 
 import tyro
+from tqdm import tqdm
+from tyro.extras import SubcommandApp
 
-from structrl.data.demos import DemoConfig
-from structrl.envs.maniskill import TASK_HORIZONS
-from structrl.sft import ModelSize, SFTConfig
+from services import awac_run, client_demo, robot_sim, stack
+from services import train as ppo_train
+from services.inference import server
+from services.plot import plot_runs
+from structrl import dilution
+from structrl.checkpoint import load_checkpoint
+from structrl.data.demos import DemoConfig, generate_demos
+from structrl.envs.maniskill import TASK_HORIZONS, EnvSpec
+from structrl.evaluation import evaluate
+from structrl.policy import FlowPolicy
+from structrl.sft import ModelSize, SFTConfig, train_sft
+
+T = TypeVar("T")
+# A subcommand's config fields are its flags (`--checkpoint`, not `--cfg.checkpoint`); the fields of
+# a config nested in it keep their prefix (`--model.width`).
+Flags = Annotated[T, tyro.conf.arg(name="")]
 
 
-def _progress(total: int, desc: str):
-    from tqdm import tqdm
-
+def _progress(total: int, desc: str) -> tqdm:
     return tqdm(total=total, desc=desc, dynamic_ncols=True, file=sys.stderr)
 
 
@@ -39,9 +66,8 @@ def default_demo_dir(
 
 # ---------------------------------------------------------------------------- demos
 @dataclass(frozen=True)
-class DemosCmd:
-    """Generate successful demonstrations from ManiSkill's motion-planning solutions (or, for
-    PlugCharger-v1's in-hand start, from its scripted corrector)."""
+class DemosConfig:
+    """Which demonstrations `structrl demos` generates (a `DemoConfig`) and where it writes them."""
 
     task: str = "PushCube-v1"
     n: int = 10
@@ -53,14 +79,14 @@ class DemosCmd:
     out: str | None = None  # default: data/demos/<task>/<mode>[-corrector]-n<N>-seed<S>
 
 
-def run_demos(cmd: DemosCmd) -> Path:
-    from structrl.data.demos import generate_demos
-
-    cfg = DemoConfig(task=cmd.task, num_demos=cmd.n, seed=cmd.seed, control_mode=cmd.control_mode,
-                     workers=cmd.workers, source=cmd.source, action_noise=cmd.action_noise)  # fmt: skip
-    out = Path(cmd.out) if cmd.out else default_demo_dir(cmd.task, cmd.control_mode, cmd.n, cmd.seed,
-                                                         cfg.resolved_source, cfg.action_noise)  # fmt: skip
-    bar = _progress(cmd.n, f"demos {cmd.task}")
+def run_demos(cfg: Flags[DemosConfig]) -> Path:
+    """Generate successful demonstrations from ManiSkill's motion-planning solutions (or, for
+    PlugCharger-v1's in-hand start, from its scripted corrector)."""
+    demos = DemoConfig(task=cfg.task, num_demos=cfg.n, seed=cfg.seed, control_mode=cfg.control_mode,
+                       workers=cfg.workers, source=cfg.source, action_noise=cfg.action_noise)  # fmt: skip
+    out = Path(cfg.out) if cfg.out else default_demo_dir(cfg.task, cfg.control_mode, cfg.n, cfg.seed,
+                                                         demos.resolved_source, demos.action_noise)  # fmt: skip
+    bar = _progress(cfg.n, f"demos {cfg.task}")
 
     def on_progress(ok: int, attempts: int) -> None:
         bar.n = ok
@@ -68,7 +94,7 @@ def run_demos(cmd: DemosCmd) -> Path:
         bar.refresh()
 
     try:
-        path = generate_demos(cfg, out, on_progress=on_progress)
+        path = generate_demos(demos, out, on_progress=on_progress)
     finally:
         bar.close()
     manifest = json.loads((path / "manifest.json").read_text())
@@ -80,9 +106,8 @@ def run_demos(cmd: DemosCmd) -> Path:
 
 
 # ---------------------------------------------------------------------------- sft
-def run_sft(cfg: SFTConfig) -> Path:
-    from structrl.sft import train_sft
-
+def run_sft(cfg: Flags[SFTConfig]) -> Path:
+    """Few-shot SFT: flow-matching behaviour cloning of a flow policy on demonstrations (resumes by default)."""
     bar = _progress(cfg.steps, "sft")
     started = False
 
@@ -105,8 +130,8 @@ def run_sft(cfg: SFTConfig) -> Path:
 
 # ---------------------------------------------------------------------------- eval
 @dataclass(frozen=True)
-class EvalCmd:
-    """Evaluate a checkpoint's deterministic policy on N fixed seeds."""
+class EvalConfig:
+    """Which checkpoint `structrl eval` evaluates, on which seeds, and where the report goes."""
 
     checkpoint: str
     episodes: int = 50
@@ -123,24 +148,20 @@ class EvalCmd:
             raise ValueError(f"--execute-steps must be >= 1, got {self.execute_steps}")
 
 
-def run_eval(cmd: EvalCmd) -> dict:
-    from structrl.checkpoint import load_checkpoint
-    from structrl.envs.maniskill import EnvSpec
-    from structrl.evaluation import evaluate
-    from structrl.policy import FlowPolicy
-
-    ckpt = load_checkpoint(cmd.checkpoint)
-    policy = FlowPolicy.from_checkpoint(ckpt, device=cmd.device)
-    if cmd.denoise_steps is not None:
-        policy.config = dataclasses.replace(policy.config, denoise_steps=cmd.denoise_steps)
+def run_eval(cfg: Flags[EvalConfig]) -> dict:
+    """Evaluate a checkpoint's deterministic policy on N fixed seeds."""
+    ckpt = load_checkpoint(cfg.checkpoint)
+    policy = FlowPolicy.from_checkpoint(ckpt, device=cfg.device)
+    if cfg.denoise_steps is not None:
+        policy.config = dataclasses.replace(policy.config, denoise_steps=cfg.denoise_steps)
     spec = EnvSpec(
         task=policy.config.task,
         control_mode=policy.config.control_mode,
-        max_episode_steps=cmd.max_episode_steps,
+        max_episode_steps=cfg.max_episode_steps,
         backend="cpu",
     )
-    out = Path(cmd.out) if cmd.out else Path(ckpt.path) / "eval.json"
-    bar = _progress(cmd.episodes, f"eval {spec.task}")
+    out = Path(cfg.out) if cfg.out else Path(ckpt.path) / "eval.json"
+    bar = _progress(cfg.episodes, f"eval {spec.task}")
     wins = 0
 
     def on_episode(r) -> None:
@@ -150,20 +171,20 @@ def run_eval(cmd: EvalCmd) -> dict:
         bar.set_postfix(success=f"{wins / bar.n:.2f}")
 
     try:
-        k = cmd.execute_steps
+        k = cfg.execute_steps
         report = evaluate(
             lambda obs, gen: policy.act(obs, generator=gen)[:, :k],
             spec,
-            [cmd.seed + i for i in range(cmd.episodes)],
+            [cfg.seed + i for i in range(cfg.episodes)],
             video_dir=out.parent / "videos",
-            num_videos=cmd.videos,
+            num_videos=cfg.videos,
             on_episode=on_episode,
         )
     finally:
         bar.close()
     result = report.to_dict()
     result["checkpoint"] = str(ckpt.path)
-    result["execute_steps"] = cmd.execute_steps
+    result["execute_steps"] = cfg.execute_steps
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(
@@ -177,80 +198,65 @@ def run_eval(cmd: EvalCmd) -> dict:
 
 # ---------------------------------------------------------------------------- dilution
 @dataclass(frozen=True)
-class DilutionCmd:
-    """The structured-noise dilution study on an SFT checkpoint (paper Tables A2/A3)."""
+class DilutionRunConfig:
+    """The dilution study (`structrl.dilution.DilutionConfig`) on one checkpoint, and where it writes."""
 
     checkpoint: str
-    num_obs: int = 16
-    num_samples: int = 256
-    sigmas: tuple[float, ...] = (0.2, 0.5)
-    rhos: tuple[float, ...] = (0.0, 0.3, 0.7, 0.95)
-    inchain_step: int | None = None  # Euler index of the in-chain injection; default T // 2
-    estimator: str = "fluctuation"  # or "sequence" (per-sequence sample ACF)
-    seed: int = 0
+    study: Flags[dilution.DilutionConfig] = field(default_factory=dilution.DilutionConfig)
     out: str | None = None  # directory; default: <checkpoint>/dilution
 
 
-def run_dilution_cmd(cmd: DilutionCmd) -> dict:
-    from structrl.checkpoint import load_checkpoint
-    from structrl.dilution import DilutionConfig, collect_observations, format_tables, plot, run_dilution
-    from structrl.envs.maniskill import EnvSpec
-    from structrl.policy import FlowPolicy
-
-    cfg = DilutionConfig(num_samples=cmd.num_samples, num_obs=cmd.num_obs, sigmas=cmd.sigmas, rhos=cmd.rhos,
-                         inchain_step=cmd.inchain_step, estimator=cmd.estimator, seed=cmd.seed)  # fmt: skip
-    ckpt = load_checkpoint(cmd.checkpoint)
+def run_dilution(cfg: Flags[DilutionRunConfig]) -> dict:
+    """The structured-noise dilution study on an SFT checkpoint (paper Tables A2/A3)."""
+    ckpt = load_checkpoint(cfg.checkpoint)
     policy = FlowPolicy.from_checkpoint(ckpt)
     spec = EnvSpec(task=policy.config.task, control_mode=policy.config.control_mode, backend="cpu")
-    obs = collect_observations(policy, spec, cfg.num_obs, seed=100_000 + cmd.seed)
-    results = run_dilution(policy.model, policy.observation(obs), policy.config.denoise_steps, cfg)
+    obs = dilution.collect_observations(policy, spec, cfg.study.num_obs, seed=100_000 + cfg.study.seed)
+    results = dilution.run_dilution(policy.model, policy.observation(obs), policy.config.denoise_steps, cfg.study)
     results["checkpoint"] = str(ckpt.path)
     results["task"] = spec.task
-    out = Path(cmd.out) if cmd.out else Path(ckpt.path) / "dilution"
+    out = Path(cfg.out) if cfg.out else Path(ckpt.path) / "dilution"
     out.mkdir(parents=True, exist_ok=True)
     (out / "dilution.json").write_text(json.dumps(results, indent=2))
-    plot(results, out / "dilution.png")
+    dilution.plot(results, out / "dilution.png")
     print(f"{spec.task}, checkpoint {ckpt.path}")
-    print(format_tables(results))
+    print(dilution.format_tables(results))
     print(f"results: {out / 'dilution.json'}; figure: {out / 'dilution.png'}")
     return results
 
 
 # ---------------------------------------------------------------------------- train / plot
-def run_train(cfg) -> dict:
+def run_train(cfg: Flags[ppo_train.TrainConfig]) -> dict:
     """PPO fine-tuning of an SFT checkpoint on ManiSkill with Ray rollout actors and Redis."""
-    from services.train import train
-
-    summary = train(cfg)
+    summary = ppo_train.train(cfg)
     print(f"finished {summary['run_id']}: {summary['env_steps']} env steps, final eval success "
           f"{summary['final_eval_success']:.2f}; run directory {summary['run_dir']}")  # fmt: skip
     return summary
 
 
 @dataclass(frozen=True)
-class PlotCmd:
-    """Learning curves (success against env steps, mean and spread over seeds) of runs in one PNG."""
+class PlotConfig:
+    """Which runs `structrl plot` draws, and into which PNG."""
 
     runs: tuple[str, ...]  # run directories (runs/train/<run_id>)
     out: str = "runs/plots/learning_curves.png"
     title: str = ""
 
 
-def run_plot(cmd: PlotCmd) -> dict:
-    from services.plot import plot_runs
-
-    summary = plot_runs([Path(r) for r in cmd.runs], Path(cmd.out), title=cmd.title)
+def run_plot(cfg: Flags[PlotConfig]) -> dict:
+    """Learning curves (success against env steps, mean and spread over seeds) of runs in one PNG."""
+    summary = plot_runs([Path(r) for r in cfg.runs], Path(cfg.out), title=cfg.title)
     for m, s in summary.items():
         print(f"{m:22s} seeds {s['seeds']}  final success mean {s['final_mean']:.2f} "
               f"[{s['final_min']:.2f}, {s['final_max']:.2f}]")  # fmt: skip
-    print(f"plot: {cmd.out}")
+    print(f"plot: {cfg.out}")
     return summary
 
 
 # ---------------------------------------------------------------------------- quickstart
 @dataclass(frozen=True)
-class QuickstartCmd:
-    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run."""
+class QuickstartConfig:
+    """The sizes of each stage of `structrl quickstart` and where it writes."""
 
     task: str = "PushCube-v1"
     demos: int = 10
@@ -263,43 +269,45 @@ class QuickstartCmd:
     out: str = "runs/quickstart"
     model: ModelSize = field(default_factory=ModelSize)
 
+    def __post_init__(self) -> None:
+        if self.task not in TASK_HORIZONS:
+            raise ValueError(f"unknown task {self.task!r}; supported: {sorted(TASK_HORIZONS)}")
 
-def run_quickstart(cmd: QuickstartCmd) -> dict:
-    if cmd.task not in TASK_HORIZONS:
-        raise SystemExit(f"unknown task {cmd.task!r}; supported: {sorted(TASK_HORIZONS)}")
+
+def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
+    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run."""
     t0 = time.perf_counter()
-    out = Path(cmd.out)
-    demo_dir = default_demo_dir(cmd.task, "pd_ee_delta_pose", cmd.demos, 0)
+    out = Path(cfg.out)
+    demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", cfg.demos, 0)
     if not (demo_dir / "manifest.json").exists():
-        run_demos(DemosCmd(task=cmd.task, n=cmd.demos, workers=cmd.workers, out=str(demo_dir)))
+        run_demos(DemosConfig(task=cfg.task, n=cfg.demos, workers=cfg.workers, out=str(demo_dir)))
     else:
         print(f"reusing demos in {demo_dir}")
     ckpt = run_sft(
         SFTConfig(
             demos=str(demo_dir),
-            out_dir=str(out / "sft" / cmd.task),
-            steps=cmd.sft_steps,
-            checkpoint_every=max(1, cmd.sft_steps // 2),
-            model=cmd.model,
+            out_dir=str(out / "sft" / cfg.task),
+            steps=cfg.sft_steps,
+            checkpoint_every=max(1, cfg.sft_steps // 2),
+            model=cfg.model,
         )
     )
     report = run_eval(
-        EvalCmd(
+        EvalConfig(
             checkpoint=str(ckpt),
-            episodes=cmd.eval_episodes,
-            videos=cmd.videos,
-            out=str(out / "eval" / f"{cmd.task}.json"),
+            episodes=cfg.eval_episodes,
+            videos=cfg.videos,
+            out=str(out / "eval" / f"{cfg.task}.json"),
         )
     )
-    if cmd.train_env_steps > 0:
-        from services.train import TrainConfig
-
+    if cfg.train_env_steps > 0:
         # a short demonstration run: smaller updates than the default, so a few happen
-        summary = run_train(TrainConfig(checkpoint=str(ckpt), method=cmd.method, total_env_steps=cmd.train_env_steps,
-                                        segments_per_update=8, eval_every=5, eval_episodes=10, checkpoint_every=10,
-                                        out_dir=str(out / "train")))  # fmt: skip
-        run_plot(PlotCmd(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
-                         title=f"{cmd.method} on {cmd.task}"))  # fmt: skip
+        train = ppo_train.TrainConfig(checkpoint=str(ckpt), method=cfg.method, total_env_steps=cfg.train_env_steps,
+                                      segments_per_update=8, eval_every=5, eval_episodes=10, checkpoint_every=10,
+                                      out_dir=str(out / "train"))  # fmt: skip
+        summary = run_train(train)
+        run_plot(PlotConfig(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
+                            title=f"{cfg.method} on {cfg.task}"))  # fmt: skip
         report["train"] = summary
         print(f"training history: {summary['run_dir']}/history.jsonl, evaluations: {summary['run_dir']}/evals.jsonl, "
               f"TensorBoard: {summary['run_dir']}/tensorboard, Prometheus targets: "
@@ -308,97 +316,85 @@ def run_quickstart(cmd: QuickstartCmd) -> dict:
     return report
 
 
-def run_serve(cfg) -> None:
+# ---------------------------------------------------------------------------- serving and the robot side
+def run_serve(cfg: Flags[server.ServeConfig]) -> None:
     """Serve a policy over HTTP (POST /act, POST /transitions, /metrics); follows a run's weights."""
-    from services.inference.server import serve
-
-    serve(cfg)
+    server.serve(cfg)
 
 
-def run_client_demo_cmd(cmd) -> dict:
+def run_client_demo(cfg: Flags[client_demo.ClientDemoConfig]) -> dict:
     """Drive ManiSkill episodes through a running inference server."""
-    from services.client_demo import run_client_demo
-
-    return run_client_demo(cmd)
+    return client_demo.run_client_demo(cfg)
 
 
-def run_robot_sim_cmd(cmd) -> dict:
+def run_robot_sim(cfg: Flags[robot_sim.RobotSimConfig]) -> dict:
     """A robot stand-in: ManiSkill driven only through the inference server's HTTP API."""
-    from services.robot_sim import run_robot_sim
-
-    return run_robot_sim(cmd)
+    return robot_sim.run_robot_sim(cfg)
 
 
-def run_awac_cmd(cmd) -> dict:
+def run_awac(cfg: Flags[awac_run.AWACRunConfig]) -> dict:
     """Off-policy AWAC on a robot's transitions, publishing weights for `structrl serve --run`."""
-    from services.awac_run import run_awac
-
-    return run_awac(cmd)
+    return awac_run.run_awac(cfg)
 
 
-def run_stack_cmd(cmd) -> dict:
-    """The stack's services as native processes: `structrl stack up|down|status`."""
-    from services.stack import run_stack
-
-    return run_stack(cmd)
-
-
-# Configs whose import pulls in Ray, Redis or FastAPI are named here and imported on demand.
-LAZY_CONFIGS = {
-    "train": ("services.train", "TrainConfig"),
-    "serve": ("services.inference.server", "ServeConfig"),
-    "client-demo": ("services.client_demo", "ClientDemoCmd"),
-    "robot-sim": ("services.robot_sim", "RobotSimCmd"),
-    "awac": ("services.awac_run", "AWACCmd"),
-    "stack": ("services.stack", "StackCmd"),
-}
-
-COMMANDS = {
-    "demos": (DemosCmd, run_demos),
-    "sft": (SFTConfig, run_sft),
-    "eval": (EvalCmd, run_eval),
-    "dilution": (DilutionCmd, run_dilution_cmd),
-    "train": (None, run_train),
-    "plot": (PlotCmd, run_plot),
-    "quickstart": (QuickstartCmd, run_quickstart),
-    "serve": (None, run_serve),
-    "client-demo": (None, run_client_demo_cmd),
-    "robot-sim": (None, run_robot_sim_cmd),
-    "awac": (None, run_awac_cmd),
-    "stack": (None, run_stack_cmd),
-}
+# ---------------------------------------------------------------------------- stack
+def run_stack_up(cfg: Flags[stack.StackUpConfig]) -> dict:
+    """Start redis-server, the AWAC learner, the inference server following it and Prometheus; print
+    their addresses, pids and command lines."""
+    state = stack.up(cfg)
+    print(json.dumps(state, indent=2))
+    return state
 
 
-def main(argv: list[str] | None = None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
-        names = ", ".join(COMMANDS)
-        if argv and argv[0] not in ("-h", "--help"):
-            import difflib
+def run_stack_down(cfg: Flags[stack.StackConfig]) -> dict:
+    """Stop every process of the stack and check that none is left."""
+    out = stack.down(cfg.dir)
+    print(f"stopped: {', '.join(out['stopped']) or 'nothing was running'}")
+    return out
 
-            close = difflib.get_close_matches(argv[0], COMMANDS, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            print(f"structrl: unknown command {argv[0]!r}{hint}; commands: {names}", file=sys.stderr)
-            raise SystemExit(2)
-        print(f"usage: structrl {{{names}}} [--help] [options]")
-        for name, (cls, fn) in COMMANDS.items():
-            doc = (cls or fn).__doc__ or ""
-            print(f"  {name:12s} {doc.strip().splitlines()[0] if doc.strip() else ''}")
-        return
-    cls, fn = COMMANDS[argv[0]]
-    if cls is None:
-        import importlib
 
-        module, name = LAZY_CONFIGS[argv[0]]
-        cls = getattr(importlib.import_module(module), name)
+def run_stack_status(cfg: Flags[stack.StackConfig]) -> dict:
+    """Print the stack's recorded state and which of its processes still run."""
+    out = stack.status(cfg.dir)
+    print(json.dumps(out, indent=2))
+    return out
+
+
+def run_stack_restart(cfg: Flags[stack.StackRestartConfig]) -> dict:
+    """Start one service again with its recorded command (stopping it first if it still runs)."""
+    pid = stack.restart(cfg.dir, cfg.service)
+    print(f"restarted {cfg.service}: pid {pid}")
+    return {"restarted": cfg.service, "pid": pid}
+
+
+# ---------------------------------------------------------------------------- the command
+def app() -> SubcommandApp:
+    """The subcommands, in the order `structrl --help` lists them."""
+    stack_app = SubcommandApp()
+    for name, fn in (("up", run_stack_up), ("down", run_stack_down), ("status", run_stack_status),
+                     ("restart", run_stack_restart)):  # fmt: skip
+        stack_app.command(fn, name=name)
+    root = SubcommandApp()
+    for name, fn in (("demos", run_demos), ("sft", run_sft), ("eval", run_eval), ("dilution", run_dilution),
+                     ("train", run_train), ("plot", run_plot), ("quickstart", run_quickstart),
+                     ("serve", run_serve), ("client-demo", run_client_demo), ("robot-sim", run_robot_sim),
+                     ("awac", run_awac)):  # fmt: skip
+        root.command(fn, name=name)
+    root.command(stack_app, name="stack", help="The stack's services as native processes: up, down, status, restart.")
+    return root
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        fn(tyro.cli(cls, args=argv[1:], prog=f"structrl {argv[0]}"))
+        app().cli(prog="structrl", args=argv, description="StructRL: online RL for flow-matching robot policies.")
     except ValueError as e:
         # Configs validate in __post_init__ and inputs (demos, checkpoints) are checked when
         # they are opened, before any work: report the message, not a traceback.
         if os.environ.get("STRUCTRL_DEBUG"):
             raise
-        print(f"structrl {argv[0]}: error: {e}", file=sys.stderr)
+        command = " ".join(itertools.takewhile(lambda a: not a.startswith("-"), argv))
+        print(f"structrl {command}: error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
 
 
@@ -406,4 +402,4 @@ if __name__ == "__main__":
     main()
 
 
-__all__ = ["main"]
+__all__ = ["app", "main"]

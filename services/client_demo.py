@@ -20,7 +20,7 @@ from structrl.client import ActResult, ChunkTransition, PolicyClient, transition
 
 
 @dataclass(frozen=True)
-class ClientDemoCmd:
+class ClientDemoConfig:
     """Drive ManiSkill episodes through a running inference server (POST /act), optionally posting
     their transitions (POST /transitions)."""
 
@@ -62,24 +62,24 @@ class _Recorder:
         return transitions_batch([replace(r, transition_id=i) for r, i in zip(self.rows, ids, strict=True)])
 
 
-def run_client_demo(cmd: ClientDemoCmd) -> dict:
+def run_client_demo(cfg: ClientDemoConfig) -> dict:
     from structrl.envs.maniskill import EnvSpec
     from structrl.evaluation import evaluate, per_chunk_seeds
 
-    client = PolicyClient(cmd.url, token=os.environ.get("STRUCTRL_API_TOKEN"), timeout=cmd.timeout, wire=cmd.wire)
+    client = PolicyClient(cfg.url, token=os.environ.get("STRUCTRL_API_TOKEN"), timeout=cfg.timeout, wire=cfg.wire)
     info = client.policy()
-    spec = EnvSpec(task=info["task"], control_mode=info["control_mode"], max_episode_steps=cmd.max_episode_steps,
+    spec = EnvSpec(task=info["task"], control_mode=info["control_mode"], max_episode_steps=cfg.max_episode_steps,
                    backend="cpu")  # fmt: skip
     recorder = _Recorder()
     ingested = {"accepted": 0, "duplicates": 0}
-    seeds = [cmd.seed + i for i in range(cmd.episodes)]
+    seeds = [cfg.seed + i for i in range(cfg.episodes)]
 
     def act(obs: dict, seed: int) -> np.ndarray:
-        recorder.last = client.act(obs["state"][0], explore=cmd.explore, seed=seed)
+        recorder.last = client.act(obs["state"][0], explore=cfg.explore, seed=seed)
         return recorder.last.action[None]
 
     def on_episode(result) -> None:
-        if cmd.transitions and recorder.rows:
+        if cfg.transitions and recorder.rows:
             reply = client.send_transitions(recorder.batch(result.seed))
             ingested["accepted"] += reply["accepted"]
             ingested["duplicates"] += reply["duplicates"]
@@ -88,13 +88,13 @@ def run_client_demo(cmd: ClientDemoCmd) -> dict:
 
     try:
         report = evaluate(per_chunk_seeds(act), spec, seeds, on_episode=on_episode,
-                          on_chunk=recorder.add if cmd.transitions else None)  # fmt: skip
+                          on_chunk=recorder.add if cfg.transitions else None)  # fmt: skip
     finally:
         client.close()
-    result = {**report.to_dict(), "server": cmd.url, "policy_version": info["version"], "transitions": ingested}
-    if cmd.out:
-        Path(cmd.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(cmd.out).write_text(json.dumps(result, indent=2))
-    print(f"{spec.task} through {cmd.url}: success at end {report.success_at_end:.1%} over {report.num_episodes} "
-          f"episodes" + (f"; transitions accepted {ingested['accepted']}" if cmd.transitions else ""))  # fmt: skip
+    result = {**report.to_dict(), "server": cfg.url, "policy_version": info["version"], "transitions": ingested}
+    if cfg.out:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.out).write_text(json.dumps(result, indent=2))
+    print(f"{spec.task} through {cfg.url}: success at end {report.success_at_end:.1%} over {report.num_episodes} "
+          f"episodes" + (f"; transitions accepted {ingested['accepted']}" if cfg.transitions else ""))  # fmt: skip
     return result

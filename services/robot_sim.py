@@ -34,7 +34,7 @@ from structrl.client import ChunkTransition, PolicyClient, PolicyServerError, tr
 
 
 @dataclass(frozen=True)
-class RobotSimCmd:
+class RobotSimConfig:
     """A robot stand-in: ManiSkill driven only through POST /act and /transitions, with a scripted corrector."""
 
     url: str = "http://127.0.0.1:8000"
@@ -68,7 +68,7 @@ class _Pending:
 
 
 class RobotSim:
-    def __init__(self, cmd: RobotSimCmd, client: PolicyClient, *, sleep=time.sleep) -> None:
+    def __init__(self, cmd: RobotSimConfig, client: PolicyClient, *, sleep=time.sleep) -> None:
         from structrl.envs.experts import CORRECTORS
         from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 
@@ -218,7 +218,7 @@ class RobotSim:
         self.env.close()
 
 
-def run_robot_sim(cmd: RobotSimCmd) -> dict:
+def run_robot_sim(cmd: RobotSimConfig) -> dict:
     client = PolicyClient(cmd.url, token=os.environ.get("STRUCTRL_API_TOKEN"), timeout=cmd.timeout, retries=0)
     sim = RobotSim(cmd, client)
     episodes = []

@@ -1,11 +1,12 @@
-"""`structrl stack up | down | status`: the services of docker-compose.yml as native processes.
+"""`structrl stack up | down | status | restart`: the services of docker-compose.yml as native processes.
 
 For machines without Docker (this one, a robot's workstation, CI): a persistent redis-server,
 the AWAC learner, the inference server following the learner's weights, and Prometheus
 scraping both (Debian's `prometheus` binary). Every process runs in its own session with its
-log under `<dir>/logs/`; ports are picked free on 127.0.0.1 and written with the pids to
-`<dir>/stack.json`, which `down` reads to stop exactly these processes (SIGTERM, then SIGKILL
-after a grace period) and checks that none is left.
+log under `<dir>/logs/`; ports are picked free on 127.0.0.1 and written with the pids and
+command lines to `<dir>/stack.json`, which `down` reads to stop exactly these processes
+(SIGTERM, then SIGKILL after a grace period) and checks that none is left, and `restart` reads
+to start one service again as it was.
 """
 
 from __future__ import annotations
@@ -17,53 +18,58 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Literal, get_args
 
 import tyro
 import yaml
 
+from services.awac_run import AWACOptions
 from services.store.keys import check_name
 from services.store.local_redis import free_port
 from structrl.checkpoint import is_checkpoint
 
-ORDER = ("redis", "learner", "inference", "prometheus")  # started in this order, stopped in reverse
+Service = Literal["redis", "learner", "inference", "prometheus"]
+ORDER: tuple[Service, ...] = get_args(Service)  # started in this order, stopped in reverse
+DEFAULT_DIR = "runs/stack"
 
 
 @dataclass(frozen=True)
-class StackCmd:
-    """Start (up), stop (down) or show (status) the native stack: redis, AWAC learner, inference, Prometheus."""
+class StackUpConfig:
+    """Start the native stack: redis-server, the AWAC learner, the inference server following it, Prometheus."""
 
-    action: tyro.conf.Positional[str]  # up | down | status | restart
-    service: str | None = None  # restart: which one (redis, learner, inference, prometheus)
-    checkpoint: str | None = None  # up: the SFT checkpoint the learner adapts
+    checkpoint: str  # the SFT checkpoint the learner adapts
     run: str = "robot"
-    dir: str = "runs/stack"
-    method: str = "structrl"
-    sigma: float = 0.1
-    utd: float = 1.0
-    critic_warmup: int = 200
-    batch_size: int = 256
-    publish_every: int = 25
-    checkpoint_every: int = 500
-    actor_lr: float | None = None  # None: the learner's default (`structrl awac --help`)
-    critic_lr: float | None = None
+    dir: str = DEFAULT_DIR
+    # the learner's options; their flags are the stack's own (--sigma, not --learner.sigma)
+    learner: Annotated[AWACOptions, tyro.conf.arg(name="")] = field(default_factory=AWACOptions)
     inference_port: int = 0  # 0: a free port
     prometheus: bool = True
     scrape_interval_s: float = 2.0
-    timeout_s: float = 120.0  # up: wait this long for every service to answer
+    timeout_s: float = 120.0  # wait this long for every service to answer
 
     def __post_init__(self) -> None:
-        if self.action not in ("up", "down", "status", "restart"):
-            raise ValueError(f"action must be up, down, status or restart, got {self.action!r}")
-        if self.action == "restart" and self.service not in ORDER:
-            raise ValueError(f"restart needs --service, one of {', '.join(ORDER)}")
         check_name("--run", self.run)
-        if self.action == "up":
-            if self.checkpoint is None or not is_checkpoint(self.checkpoint):
-                raise ValueError(f"stack up needs --checkpoint pointing at a checkpoint, got {self.checkpoint}")
-            if self.prometheus and shutil.which("prometheus") is None:
-                raise ValueError("prometheus is not installed (scripts/setup.sh installs it), or pass --no-prometheus")
+        if not is_checkpoint(self.checkpoint):
+            raise ValueError(f"stack up needs --checkpoint pointing at a checkpoint, got {self.checkpoint}")
+        if self.prometheus and shutil.which("prometheus") is None:
+            raise ValueError("prometheus is not installed (scripts/setup.sh installs it), or pass --no-prometheus")
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """Which stack: the directory its `stack up` ran in."""
+
+    dir: str = DEFAULT_DIR
+
+
+@dataclass(frozen=True)
+class StackRestartConfig:
+    """Start one service of a running stack again with its recorded command (stopping it first if it still runs)."""
+
+    service: Service
+    dir: str = DEFAULT_DIR
 
 
 def _state_path(root: Path) -> Path:
@@ -110,6 +116,16 @@ def _spawn(name: str, args: list[str], root: Path, state: dict) -> int:
     return proc.pid
 
 
+def _stop(pid: int, grace_s: float) -> None:
+    """SIGTERM (a service checkpoints or flushes on it), then SIGKILL after `grace_s`."""
+    os.kill(pid, signal.SIGTERM)
+    deadline = time.monotonic() + grace_s
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    if _alive(pid):
+        os.kill(pid, signal.SIGKILL)
+
+
 def _wait(predicate, what: str, timeout: float, pids: dict[str, int]) -> None:
     deadline = time.monotonic() + timeout
     while not predicate():
@@ -153,20 +169,20 @@ def _prometheus_config(root: Path, run: str, inference: str, learner_targets: Pa
     return path
 
 
-def up(cmd: StackCmd) -> dict:
-
+def up(cfg: StackUpConfig) -> dict:
+    """Start every service (stopping the ones already started if one fails); returns the stack's state."""
     from services.store import connect
 
-    root = Path(cmd.dir)
-    existing = status(cmd.dir)
+    root = Path(cfg.dir)
+    existing = status(cfg.dir)
     if existing.get("running"):
         raise ValueError(f"a stack is already running from {root} ({existing['running']}); `structrl stack down` first")
     (root / "logs").mkdir(parents=True, exist_ok=True)
     exe = [sys.executable, "-m", "services.cli"]
-    redis_port, inf_port = free_port(), cmd.inference_port or free_port()
+    redis_port, inf_port = free_port(), cfg.inference_port or free_port()
     redis_url = f"redis://127.0.0.1:{redis_port}/0"
     pids: dict[str, int] = {}
-    state = {"dir": str(root.resolve()), "run": cmd.run, "redis_url": redis_url, "pids": pids, "commands": {},
+    state = {"dir": str(root.resolve()), "run": cfg.run, "redis_url": redis_url, "pids": pids, "commands": {},
              "started": {}, "inference_url": f"http://127.0.0.1:{inf_port}"}  # fmt: skip
 
     def save() -> None:
@@ -187,45 +203,38 @@ def up(cmd: StackCmd) -> dict:
             except Exception:
                 return False
 
-        _wait(redis_up, "redis-server", cmd.timeout_s, pids)
+        _wait(redis_up, "redis-server", cfg.timeout_s, pids)
         learner_dir = root / "awac"
-        learner_args = [
-            *exe, "awac", "--checkpoint", cmd.checkpoint, "--run", cmd.run, "--out-dir", str(learner_dir),
-            "--redis-url", redis_url, "--method", cmd.method, "--sigma", str(cmd.sigma), "--utd", str(cmd.utd),
-            "--critic-warmup", str(cmd.critic_warmup), "--batch-size", str(cmd.batch_size),
-            "--publish-every", str(cmd.publish_every), "--checkpoint-every", str(cmd.checkpoint_every),
-        ]  # fmt: skip
-        for flag, value in (("--actor-lr", cmd.actor_lr), ("--critic-lr", cmd.critic_lr)):
-            if value is not None:
-                learner_args += [flag, str(value)]
+        learner_args = [*exe, "awac", "--checkpoint", cfg.checkpoint, "--run", cfg.run, "--out-dir", str(learner_dir),
+                        "--redis-url", redis_url, *cfg.learner.to_argv()]  # fmt: skip
         _spawn("learner", learner_args, root, state)
         save()
-        inference_args = [*exe, "serve", "--run", cmd.run, "--port", str(inf_port), "--redis-url", redis_url,
+        inference_args = [*exe, "serve", "--run", cfg.run, "--port", str(inf_port), "--redis-url", redis_url,
                           "--poll-s", "0.5"]  # fmt: skip
         _spawn("inference", inference_args, root, state)
         save()
 
-        _wait(_answers(f"{state['inference_url']}/readyz"), "the inference server", cmd.timeout_s, pids)
-        targets = learner_dir / cmd.run / "prometheus_targets.json"
-        _wait(targets.exists, "the learner's metrics endpoint", cmd.timeout_s, pids)
-        if cmd.prometheus:
+        _wait(_answers(f"{state['inference_url']}/readyz"), "the inference server", cfg.timeout_s, pids)
+        targets = learner_dir / cfg.run / "prometheus_targets.json"
+        _wait(targets.exists, "the learner's metrics endpoint", cfg.timeout_s, pids)
+        if cfg.prometheus:
             prom_port = free_port()
-            cfg = _prometheus_config(root, cmd.run, f"127.0.0.1:{inf_port}", targets, cmd.scrape_interval_s)
-            args = ["prometheus", f"--config.file={cfg.resolve()}",
+            prom_cfg = _prometheus_config(root, cfg.run, f"127.0.0.1:{inf_port}", targets, cfg.scrape_interval_s)
+            args = ["prometheus", f"--config.file={prom_cfg.resolve()}",
                     f"--storage.tsdb.path={(root / 'prometheus').resolve()}",
                     f"--web.listen-address=127.0.0.1:{prom_port}"]  # fmt: skip
             _spawn("prometheus", args, root, state)
             state["prometheus_url"] = f"http://127.0.0.1:{prom_port}"
             save()
-            _wait(_answers(f"{state['prometheus_url']}/-/ready"), "Prometheus", cmd.timeout_s, pids)
+            _wait(_answers(f"{state['prometheus_url']}/-/ready"), "Prometheus", cfg.timeout_s, pids)
     except BaseException:
-        down(cmd.dir)
+        down(cfg.dir)
         raise
-    print(json.dumps(state, indent=2))
     return state
 
 
 def status(directory: str) -> dict:
+    """The stack's recorded state (urls, pids, command lines) with `running`: its processes still alive."""
     path = _state_path(Path(directory))
     if not path.exists():
         return {"running": {}}
@@ -241,12 +250,7 @@ def down(directory: str, *, grace_s: float = 15.0) -> dict:
     for name in reversed(ORDER):
         pid = pids.get(name)
         if pid is not None and _ours(state, name):  # never signal a reused pid
-            os.kill(pid, signal.SIGTERM)
-            deadline = time.monotonic() + grace_s
-            while _alive(pid) and time.monotonic() < deadline:
-                time.sleep(0.1)
-            if _alive(pid):
-                os.kill(pid, signal.SIGKILL)
+            _stop(pid, grace_s)
     left = {n: p for n, p in pids.items() if _ours(state, n)}
     if left:
         raise RuntimeError(f"processes still running after stack down: {left}")
@@ -264,29 +268,8 @@ def restart(directory: str, name: str, *, grace_s: float = 15.0) -> int:
         raise ValueError(f"no stack service {name!r} recorded in {_state_path(root)}")
     pid = state["pids"].get(name)
     if pid is not None and _ours(state, name):
-        os.kill(pid, signal.SIGTERM)
-        deadline = time.monotonic() + grace_s
-        while _alive(pid) and time.monotonic() < deadline:
-            time.sleep(0.1)
-        if _alive(pid):
-            os.kill(pid, signal.SIGKILL)
+        _stop(pid, grace_s)
     _spawn(name, state["commands"][name], root, state)
     state.pop("running", None)
     _state_path(root).write_text(json.dumps(state, indent=2))
     return state["pids"][name]
-
-
-def run_stack(cmd: StackCmd) -> dict:
-    if cmd.action == "restart":
-        pid = restart(cmd.dir, cmd.service)
-        print(f"restarted {cmd.service}: pid {pid}")
-        return {"restarted": cmd.service, "pid": pid}
-    if cmd.action == "up":
-        return up(cmd)
-    if cmd.action == "down":
-        out = down(cmd.dir)
-        print(f"stopped: {', '.join(out['stopped']) or 'nothing was running'}")
-        return out
-    out = status(cmd.dir)
-    print(json.dumps(out, indent=2))
-    return out

@@ -120,7 +120,7 @@ def test_cli_sft_then_eval_writes_a_report_and_video(tmp_path, pushcube_demos):
         (["demos", "--control-mode", "pd_joint_vel"], "control mode 'pd_joint_vel' has no declared action groups"),
         (["sft", "--demos", "/nonexistent/demos"], "demonstrations not found"),
         (["eval", "--checkpoint", "/nonexistent/ckpt"], "checkpoint not found"),
-        (["evl"], "unknown command 'evl' (did you mean 'eval'?)"),
+        (["evl"], "Unrecognized options: evl"),
     ],
 )
 def test_cli_bad_input_is_named_before_work_starts(args, message, tmp_path):

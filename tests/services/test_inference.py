@@ -511,7 +511,7 @@ def test_client_retries_a_server_that_is_not_up_yet_and_gives_up_with_the_transp
 
 
 def test_maniskill_episodes_through_the_client_match_the_in_process_policy(sft_checkpoint, redis_url, redis_client):
-    from services.client_demo import ClientDemoCmd, run_client_demo
+    from services.client_demo import ClientDemoConfig, run_client_demo
     from structrl.envs.maniskill import EnvSpec
     from structrl.evaluation import evaluate, per_chunk_seeds
 
@@ -523,7 +523,7 @@ def test_maniskill_episodes_through_the_client_match_the_in_process_policy(sft_c
             EnvSpec(task="PushCube-v1", max_episode_steps=30), seeds,
         )  # fmt: skip
         with served(redis_url, checkpoint=sft_checkpoint) as url:
-            remote = run_client_demo(ClientDemoCmd(url=url, episodes=3, explore=explore, transitions=not explore,
+            remote = run_client_demo(ClientDemoConfig(url=url, episodes=3, explore=explore, transitions=not explore,
                                                    max_episode_steps=30))  # fmt: skip
         assert [(e.seed, e.success_at_end, e.steps) for e in local.episodes] == [
             (e["seed"], e["success_at_end"], e["steps"]) for e in remote["episodes"]
@@ -578,7 +578,7 @@ def test_robot_sim_waits_for_a_server_that_comes_up_late_and_a_latest_pointer_se
     accepts a checkpoints/latest pointer as its checkpoint."""
     from pathlib import Path
 
-    from services.robot_sim import RobotSim, RobotSimCmd
+    from services.robot_sim import RobotSim, RobotSimConfig
 
     latest = Path(sft_checkpoint).parent / "latest"
     cfg = _cfg(checkpoint=str(latest))
@@ -589,7 +589,7 @@ def test_robot_sim_waits_for_a_server_that_comes_up_late_and_a_latest_pointer_se
     thread.start()
     try:
         url = f"http://127.0.0.1:{port}"
-        sim = RobotSim(RobotSimCmd(url=url, episodes=1, control_hz=0, intervention_rate=0, max_episode_steps=10),
+        sim = RobotSim(RobotSimConfig(url=url, episodes=1, control_hz=0, intervention_rate=0, max_episode_steps=10),
                        PolicyClient(url, retries=0, timeout=5.0))  # fmt: skip
         episode = sim.episode(0)
         sim.close()

@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-from services.stack import StackCmd, _alive, down, restart, status, up
+from services.awac_run import AWACOptions
+from services.stack import StackUpConfig, _alive, down, restart, status, up
 from services.store import ReplayBuffer, WeightStore, connect
 from structrl.checkpoint import PolicyConfig, save_checkpoint
 from structrl.data.normalize import NormStats
@@ -76,9 +77,9 @@ def test_pickcube_state_size_matches_the_fixture():
 
 def test_the_stack_learns_from_robot_sim_survives_faults_and_stops_clean(pick_checkpoint, tmp_path):
     d = tmp_path / "stack"
-    state = up(StackCmd("up", checkpoint=pick_checkpoint, run="robot", dir=str(d), critic_warmup=5, batch_size=16,
-                        publish_every=2, checkpoint_every=5, utd=2.0, actor_lr=1e-4,
-                        scrape_interval_s=1.0))  # fmt: skip
+    learner = AWACOptions(critic_warmup=5, batch_size=16, publish_every=2, checkpoint_every=5, utd=2.0, actor_lr=1e-4)
+    state = up(StackUpConfig(checkpoint=pick_checkpoint, run="robot", dir=str(d), learner=learner,
+                             scrape_interval_s=1.0))  # fmt: skip
     try:
         learner_cmd = state["commands"]["learner"]
         assert learner_cmd[learner_cmd.index("--actor-lr") + 1] == "0.0001" and "--critic-lr" not in learner_cmd
