@@ -38,12 +38,95 @@ def test_docker_compose_files_validate_and_name_the_stack_services():
     assert devices[0]["capabilities"] == ["gpu"]
 
 
-def test_prometheus_scrapes_the_inference_server_and_the_training_run():
+def _prometheus_api(url: str, path: str, **params) -> dict:
+    import httpx
+
+    body = httpx.get(f"{url}/api/v1/{path}", params=params, timeout=5).json()
+    assert body["status"] == "success", body
+    return body["data"]
+
+
+def test_prometheus_scrapes_the_inference_server_and_the_training_run(tmp_path):
+    """The real Prometheus binary, run on deploy/prometheus.yml with its two targets pointed at real
+    metrics endpoints on loopback (the compose network's `inference:8000`, the run directory's
+    prometheus_targets.json in the layout `structrl train` writes), scrapes both: the targets are
+    up and the series they export arrive with their values."""
+    import json
+    import socket
+    import time
+
+    import httpx
+
+    from services.metrics import InferenceMetrics, LearnerMetrics, RolloutMetrics, serve
+
     cfg = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
     jobs = {job["job_name"]: job for job in cfg["scrape_configs"]}
     assert jobs["structrl-inference"]["static_configs"][0]["targets"] == ["inference:8000"]
     (path,) = jobs["structrl-train"]["file_sd_configs"][0]["files"]
     assert path.endswith("/prometheus_targets.json") and "*" not in path.rsplit("/", 1)[0]
+
+    inference, learner, worker = InferenceMetrics.create(), LearnerMetrics.create(), RolloutMetrics.create("worker-0")
+    inference.requests.labels("/act", "200").inc(3)
+    learner.updates.inc(2)
+    worker.env_steps.inc(160)
+    ports = {name: serve(m.registry) for name, m in (("inference", inference), ("learner", learner),
+                                                        ("worker-0", worker))}  # fmt: skip
+    run_dir = tmp_path / "runs" / "structrl-PushCube-v1-s0"
+    run_dir.mkdir(parents=True)
+    sd = [{"targets": [f"127.0.0.1:{ports[name]}"], "labels": {"job": "structrl", "component": name,
+                                                                "run": run_dir.name}}
+          for name in ("learner", "worker-0")]  # fmt: skip
+    (run_dir / "prometheus_targets.json").write_text(json.dumps(sd))
+
+    # the deploy file with its addresses made local and its intervals shortened
+    cfg["global"] = {**cfg["global"], "scrape_interval": "1s", "evaluation_interval": "1s"}
+    jobs["structrl-inference"]["static_configs"][0]["targets"] = [f"127.0.0.1:{ports['inference']}"]
+    jobs["structrl-train"]["file_sd_configs"][0]["files"] = [str(run_dir / "prometheus_targets.json")]
+    (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        prom_port = sock.getsockname()[1]
+    binary = shutil.which("prometheus")
+    assert binary, "prometheus is missing: scripts/setup.sh installs Debian's package"
+    args = [binary, f"--config.file={tmp_path / 'prometheus.yml'}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+            f"--web.listen-address=127.0.0.1:{prom_port}"]  # fmt: skip
+    url = f"http://127.0.0.1:{prom_port}"
+    with open(tmp_path / "prometheus.log", "wb") as log:
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        up: dict[str, set[str]] = {}
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, (tmp_path / "prometheus.log").read_text()
+            try:
+                targets = _prometheus_api(url, "targets")["activeTargets"]
+            except httpx.TransportError:  # not listening yet
+                targets = []
+            up = {}
+            for t in targets:
+                if t["health"] == "up":
+                    up.setdefault(t["scrapePool"], set()).add(t["labels"].get("component", t["labels"]["instance"]))
+            if up == {"structrl-inference": {f"127.0.0.1:{ports['inference']}"},
+                      "structrl-train": {"learner", "worker-0"}}:  # fmt: skip
+                break
+            time.sleep(0.5)
+        else:
+            raise AssertionError(f"targets up after 60 s: {up}\n{(tmp_path / 'prometheus.log').read_text()}")
+
+        def series(query: str) -> dict[str, float]:
+            result = _prometheus_api(url, "query", query=query)["result"]
+            return {r["metric"].get("component", r["metric"]["job"]): float(r["value"][1]) for r in result}
+
+        assert series('structrl_inference_requests_total{endpoint="/act",status="200"}') == {"structrl-inference": 3}
+        assert series('structrl_learner_updates_total{job="structrl",run="structrl-PushCube-v1-s0"}') == {"learner": 2}
+        assert series('structrl_rollout_env_steps_total{worker="worker-0"}') == {"worker-0": 160}
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
 
 
 def _exported(registry) -> set[str]:
