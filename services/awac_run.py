@@ -17,10 +17,14 @@ import time
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from services.learner.awac import AWACLearnerConfig, AWACService
 from services.process import init_process
 from services.store import connect
 from services.store.keys import check_name
+from structrl.agent import ExplorationSpec
+from structrl.algos.awac import AWACConfig
 from structrl.checkpoint import is_checkpoint
+from structrl.learners.awac import AWACUpdateConfig
 
 log = logging.getLogger("structrl.awac")
 
@@ -30,24 +34,25 @@ class AWACOptions:
     """How the AWAC learner learns: exploration, update schedule, optimisers, process settings.
 
     Declared once for `structrl awac` (AWACRunConfig derives from it) and `structrl stack up`
-    (which nests it and starts the learner with `to_argv()`).
+    (which nests it and starts the learner with `to_argv()`); where the learner's own configs
+    have a default, it is theirs.
     """
 
     method: str = "structrl"  # an action-space method (`structrl.exploration.action_space_methods()`)
     sigma: float = 0.1
     replay_capacity: int = 200_000
-    utd: float = 1.0  # critic updates per online transition ingested
-    batch_size: int = 256
-    critic_warmup: int = 200  # critic updates before the first actor update
-    publish_every: int = 25  # actor updates between published weight versions
-    checkpoint_every: int = 500  # critic updates between checkpoints
-    keep_versions: int | None = 20  # weight versions kept in Redis; None: every one
-    actor_lr: float = 3e-5
-    critic_lr: float = 3e-4
-    gamma: float = 0.99
-    device: str = "auto"
+    utd: float = AWACLearnerConfig.utd  # critic updates per online transition ingested
+    batch_size: int = AWACLearnerConfig.batch_size
+    critic_warmup: int = AWACLearnerConfig.critic_warmup  # critic updates before the first actor update
+    publish_every: int = AWACLearnerConfig.publish_every  # actor updates between published weight versions
+    checkpoint_every: int = AWACLearnerConfig.checkpoint_every  # critic updates between checkpoints
+    keep_versions: int | None = AWACLearnerConfig.keep_versions  # weight versions kept in Redis; None: every one
+    actor_lr: float = AWACUpdateConfig.actor_lr
+    critic_lr: float = AWACUpdateConfig.critic_lr
+    gamma: float = AWACConfig.gamma
+    device: str = AWACLearnerConfig.device
     torch_threads: int = 1
-    seed: int = 0
+    seed: int = AWACLearnerConfig.seed
     log_every: int = 50
 
     def __post_init__(self) -> None:
@@ -100,11 +105,6 @@ class AWACRunConfig(AWACOptions):
 
 
 def run_awac(cmd: AWACRunConfig) -> dict:
-    from services.learner.awac import AWACLearnerConfig, AWACService
-    from structrl.agent import ExplorationSpec
-    from structrl.algos.awac import AWACConfig
-    from structrl.learners.awac import AWACUpdateConfig
-
     init_process(torch_threads=cmd.torch_threads)
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     url = cmd.redis_url or os.environ.get("REDIS_URL")
