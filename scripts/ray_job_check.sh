@@ -36,8 +36,16 @@ for _ in $(seq 60); do
   sleep 1
 done
 for attempt in $(seq 30); do
-  if out=$($RAY job submit --address "http://127.0.0.1:$DASH" -- "$ROOT/.venv/bin/structrl" train --checkpoint "$CKPT" "$@" 2>&1); then
-    printf '%s\n' "$out"; exit 0
+  JOB="structrl-train-${TMP##*.}-$attempt"
+  if out=$($RAY job submit --address "http://127.0.0.1:$DASH" --submission-id "$JOB" -- "$ROOT/.venv/bin/structrl" train --checkpoint "$CKPT" "$@" 2>&1); then
+    printf '%s\n' "$out"
+    # the job as the cluster recorded it, read back through the job API (one JSON line)
+    .venv/bin/python -c 'import json, sys; from ray.job_submission import JobSubmissionClient
+info = JobSubmissionClient(sys.argv[1]).get_job_info(sys.argv[2])
+print("recorded job:", json.dumps({"submission_id": info.submission_id, "status": info.status.value,
+                                   "entrypoint": info.entrypoint, "message": info.message}))' \
+      "http://127.0.0.1:$DASH" "$JOB"
+    exit 0
   fi
   printf '%s\n' "$out"
   grep -q "No available agent" <<<"$out" || exit 1
