@@ -30,6 +30,7 @@ from services.process import init_process
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.keys import check_name
 from structrl.checkpoint import is_checkpoint
+from structrl.device import resolve_device
 
 log = logging.getLogger("structrl.inference")
 TOKEN_ENV = "STRUCTRL_API_TOKEN"
@@ -83,14 +84,6 @@ class ServeConfig:
         return self.replay or self.run or "serve"
 
 
-def _device(name: str) -> str:
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return name
-
-
 def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
     from services.presets import method
     from structrl.agent import Agent
@@ -120,7 +113,8 @@ def build_app(cfg: ServeConfig, *, redis_url: str, api_token: str | None = None)
     client = connect(redis_url)
     store = WeightStore(client, cfg.run) if cfg.run is not None else None
     agent, version = _initial_agent(cfg, store)
-    engine = PolicyEngine(agent, version=version, device=_device(cfg.device), seed=cfg.seed, threads=cfg.torch_threads)
+    device = str(resolve_device(cfg.device))
+    engine = PolicyEngine(agent, version=version, device=device, seed=cfg.seed, threads=cfg.torch_threads)
     metrics = InferenceMetrics.create()
     health = Health()
     prefix = cfg.replay_prefix

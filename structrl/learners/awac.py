@@ -62,7 +62,7 @@ class AWACLearner:
     def __init__(
         self, agent: Agent, cfg: AWACUpdateConfig, *, device: str | torch.device = "cpu", seed: int = 0
     ) -> None:
-        if agent.model.config.use_rgb:
+        if agent.model.image_size is not None:
             raise ValueError("the AWAC learner reads state observations; this policy reads images")
         if agent.policy.denoise_steps != 1:
             raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
