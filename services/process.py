@@ -8,14 +8,14 @@ engine's model thread also sets its own count: torch keeps that count per thread
 
 from __future__ import annotations
 
+import torch
+
 
 def init_process(*, torch_threads: int) -> None:
     """Use `torch_threads` threads for torch's CPU kernels in this process (1 for the small policy:
     several processes share the cores)."""
     if torch_threads < 1:
         raise ValueError(f"torch_threads must be >= 1, got {torch_threads}")
-    import torch  # here, so importing this module stays light for the CLI
-
     torch.set_num_threads(torch_threads)
 
 
