@@ -1,6 +1,6 @@
 """`structrl stack up | down | status | restart`: the services of docker-compose.yml as native processes.
 
-For machines without Docker (this one, a robot's workstation, CI): a persistent redis-server,
+For machines without Docker (a development machine, a robot's workstation, CI): a persistent redis-server,
 the AWAC learner, the inference server following the learner's weights, and Prometheus
 scraping both (Debian's `prometheus` binary). Every process runs in its own session with its
 log under `<dir>/logs/`; ports are picked free on 127.0.0.1 and written with the pids and

@@ -2,9 +2,9 @@
 
 The composition root of a training run. It starts (or joins) Ray and Redis, creates the learner
 actor, the rollout actors and an evaluation actor, drives updates until the env-step budget is
-spent, evaluates on fixed seeds, checkpoints, writes TensorBoard logs and a JSON-lines history,
-and serves Prometheus metrics (learner and every rollout actor serve their own; their addresses
-are in Redis and in <run_dir>/prometheus_targets.json for file-based discovery).
+spent, evaluates on fixed seeds, checkpoints, and writes TensorBoard logs and a JSON-lines
+history. The learner and every rollout actor serve their own Prometheus metrics; the trainer
+writes their addresses (from Redis) to <run_dir>/prometheus_targets.json for file-based discovery.
 
 Locally (`ray.init()` on this machine, a redis-server it starts itself) or on a cluster
 (`RAY_ADDRESS`, `REDIS_URL`; `ray job submit -- structrl train ...`).
