@@ -126,6 +126,10 @@ class InferenceMetrics:
     registry: CollectorRegistry
     requests: Counter  # labels: endpoint, status
     latency: Histogram  # labels: endpoint
+    act_requests: Counter  # labels: transport (http, websocket), status
+    act_seconds: Histogram  # labels: transport
+    websocket_connections: Gauge
+    websocket_refused: Counter
     batch_rows: Histogram
     queue_wait: Histogram
     model_seconds: Histogram
@@ -149,6 +153,21 @@ class InferenceMetrics:
             latency=Histogram(
                 "structrl_inference_request_seconds", "Request latency in the server", ["endpoint"],
                 buckets=LATENCY_BUCKETS, registry=r,
+            ),
+            act_requests=Counter(
+                "structrl_inference_act_requests", "Chunk requests (POST /act, websocket frames) by transport, status",
+                ["transport", "status"], registry=r,
+            ),
+            act_seconds=Histogram(
+                "structrl_inference_act_seconds", "Chunk request latency in the server by transport", ["transport"],
+                buckets=LATENCY_BUCKETS, registry=r,
+            ),
+            websocket_connections=Gauge(
+                "structrl_inference_websocket_connections", "Open openpi websocket connections", registry=r
+            ),
+            websocket_refused=Counter(
+                "structrl_inference_websocket_refused", "Websocket handshakes refused (missing or wrong key)",
+                registry=r,
             ),
             batch_rows=Histogram(
                 "structrl_inference_batch_rows", "Observation rows per model forward", buckets=BATCH_BUCKETS, registry=r

@@ -1,10 +1,13 @@
-"""The FastAPI app: POST /act, POST /transitions, GET /v1/policy, /healthz, /readyz, /metrics.
+"""The FastAPI app: POST /act, POST /transitions, GET /v1/policy, /healthz, /readyz, /metrics, and
+openpi's websocket protocol at `/` (see `websocket`).
 
 `create_app` takes its collaborators (engine, replay sink, weight follower, metrics) and owns
 no globals. Bodies are JSON or msgpack (`Content-Type`); responses follow `Accept`, else the
 request's format. The /act answer is `structrl.api.ActResult`, the class the client parses it
-with. Client mistakes become 4xx with a message naming the field (see `schema`);
-an unexpected server fault is a 500 that names no client field.
+with; a websocket frame is answered through the same path (`serve_act`: one batcher, one
+engine). Client mistakes become 4xx with an `ErrorBody` naming the field (see `schema`);
+an unexpected server fault is a 500 that names no client field. The OpenAPI document is
+`openapi.finish` over FastAPI's.
 """
 
 from __future__ import annotations
@@ -18,8 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import redis
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, WebSocket
 from fastapi.concurrency import run_in_threadpool
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
@@ -27,7 +31,7 @@ from services.inference.batcher import DynamicBatcher
 from services.inference.engine import BatchShare, PolicyEngine
 from services.inference.follower import Health, WeightFollower
 from services.inference.ingest import TransitionSink
-from services.inference.openapi import act_openapi, transitions_openapi
+from services.inference.openapi import DESCRIPTION, Limits, finish
 from services.inference.schema import (
     JSON,
     MSGPACK,
@@ -38,15 +42,17 @@ from services.inference.schema import (
     parse_act,
     parse_transitions,
 )
+from services.inference.websocket import OpenpiEndpoint
 from services.metrics import InferenceMetrics
 from services.store import WeightStore
-from structrl.api import ActResult
+from structrl.api import ActResult, ErrorBody
 from structrl.wire import jsonable, packb
 
 log = logging.getLogger("structrl.inference")
 
 OPEN_PATHS = frozenset(("/healthz", "/readyz"))  # reachable without the token (probes)
 ROUTES = frozenset(("/act", "/transitions", "/v1/policy", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json"))
+WEBSOCKET_SCHEMES = (b"Bearer", b"Api-Key")  # openpi's client sends "Api-Key <key>"
 
 
 @dataclass(frozen=True)
@@ -65,14 +71,18 @@ class AppConfig:
 
 
 class _Guard:
-    """ASGI middleware: bearer-token auth, and request counts / latency by endpoint and status."""
+    """ASGI middleware: token auth (HTTP: `Bearer`; a websocket handshake: `Bearer` or openpi's
+    `Api-Key`), and request counts / latency by endpoint and status (/act also by transport)."""
 
     def __init__(self, app, *, token: str | None, metrics: InferenceMetrics) -> None:
         self.app = app
-        self.token = None if token is None else f"Bearer {token}".encode()
+        self.token = token
         self.metrics = metrics
 
     async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] == "websocket":
+            await self._websocket(scope, receive, send)
+            return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -88,21 +98,45 @@ class _Guard:
             await send(message)
 
         try:
-            if self.token is not None and path not in OPEN_PATHS and not self._authorized(scope):
-                response = JSONResponse(
-                    {"detail": "missing or wrong bearer token", "field": "Authorization"},
-                    status_code=401, headers={"WWW-Authenticate": "Bearer"},
-                )  # fmt: skip
+            if self.token is not None and path not in OPEN_PATHS and not self._authorized(scope, (b"Bearer",)):
+                response = JSONResponse(ErrorBody("missing or wrong bearer token", "Authorization").to_payload(),
+                                        status_code=401, headers={"WWW-Authenticate": "Bearer"})  # fmt: skip
                 await response(scope, receive, send_status)
                 return
             await self.app(scope, receive, send_status)
         finally:
+            seconds = time.perf_counter() - t0
             self.metrics.requests.labels(endpoint, str(status)).inc()
-            self.metrics.latency.labels(endpoint).observe(time.perf_counter() - t0)
+            self.metrics.latency.labels(endpoint).observe(seconds)
+            if endpoint == "/act":
+                self.metrics.act_requests.labels("http", str(status)).inc()
+                self.metrics.act_seconds.labels("http").observe(seconds)
 
-    def _authorized(self, scope) -> bool:
+    async def _websocket(self, scope, receive, send) -> None:
+        """A handshake without the key is refused before any frame: 401 where the server can send
+        an HTTP response to a handshake, else a close (403)."""
+        if self.token is None or self._authorized(scope, WEBSOCKET_SCHEMES):
+            await self.app(scope, receive, send)
+            return
+        self.metrics.websocket_refused.inc()
+        message = await receive()  # websocket.connect
+        if message["type"] != "websocket.connect":
+            return
+        if "websocket.http.response" in scope.get("extensions", {}):
+            body = json.dumps(ErrorBody("missing or wrong key: send Authorization: Api-Key <token> or Bearer <token>",
+                                        "Authorization").to_payload()).encode()  # fmt: skip
+            headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                       (b"www-authenticate", b"Api-Key, Bearer")]  # fmt: skip
+            await send({"type": "websocket.http.response.start", "status": 401, "headers": headers})
+            await send({"type": "websocket.http.response.body", "body": body})
+        else:
+            await send({"type": "websocket.close", "code": 1008})
+
+    def _authorized(self, scope, schemes: tuple[bytes, ...]) -> bool:
         got = next((v for k, v in scope["headers"] if k == b"authorization"), b"")
-        return hmac.compare_digest(got, self.token)
+        scheme, _, key = got.partition(b" ")
+        ok = hmac.compare_digest(key, self.token.encode())  # compared whatever the scheme, in constant time
+        return ok and scheme in schemes
 
 
 async def read_body(request: Request, limit: int) -> bytes:
@@ -177,37 +211,58 @@ def create_app(
                 follower.stop()
             await batcher.stop()
 
-    app = FastAPI(
-        title="StructRL inference server",
-        version="1",
-        description="Noisy action chunks from a flow policy (POST /act) and chunk-transition ingest "
-        "(POST /transitions). Bodies are JSON or application/msgpack with numpy arrays as raw buffers.",
-        lifespan=lifespan,
-    )
+    description = DESCRIPTION.format(max_body_bytes=config.max_body_bytes)
+    app = FastAPI(title="StructRL inference server", version="1", description=description, lifespan=lifespan)
     app.state.engine, app.state.batcher, app.state.health = engine, batcher, health
+    limits = Limits(max_rows=config.max_batch_rows, max_transitions=config.max_transitions,
+                    max_body_bytes=config.max_body_bytes)  # fmt: skip
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            doc = get_openapi(title=app.title, version=app.version, description=description, routes=app.routes)
+            app.openapi_schema = finish(doc, engine.spec, limits, auth=config.api_token is not None)
+        return app.openapi_schema
+
+    app.openapi = openapi
 
     @app.exception_handler(RequestError)
     async def _client_error(request: Request, exc: RequestError) -> JSONResponse:
-        if request.url.path == "/transitions":
+        if request.url.path == "/transitions" and exc.status != 409:  # 409s are counted as unknown_version
             metrics.transitions_rejected.labels("too_large" if exc.status == 413 else "invalid").inc()
         return JSONResponse(exc.body(), status_code=exc.status)
 
-    @app.post("/act", openapi_extra=act_openapi(engine.spec), summary="A (noisy) action chunk for an observation")
-    async def act(request: Request) -> Response:
-        t0 = time.perf_counter()
-        kind = media_type(request.headers.get("content-type"))
-        body = decode_body(await read_body(request, config.max_body_bytes), kind)
-        req = parse_act(body, engine.spec, max_rows=config.max_batch_rows)
+    @app.exception_handler(Exception)
+    async def _server_error(request: Request, exc: Exception) -> JSONResponse:
+        log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        return JSONResponse(ErrorBody(f"server error: {type(exc).__name__}").to_payload(), status_code=500)
+
+    async def serve_act(req: ActRequest, *, request_id: str | None, t0: float) -> ActResult:
+        """One validated chunk request through the batcher: the HTTP and the websocket path."""
         share, info = await batcher.submit(req, req.rows)
         metrics.queue_wait.observe(info.queue_s)
         timing = {
             "queue_ms": 1e3 * info.queue_s, "model_ms": 1e3 * share.model_s, "batch_rows": share.batch_rows,
             "batch_requests": info.batch_requests, "total_ms": 1e3 * (time.perf_counter() - t0),
         }  # fmt: skip
-        result = _act_result(share, req, request_id=body.get("request_id"), timing=timing)
+        return _act_result(share, req, request_id=request_id, timing=timing)
+
+    @app.post("/act", summary="A (noisy) action chunk for an observation")
+    async def act(request: Request) -> Response:
+        t0 = time.perf_counter()
+        kind = media_type(request.headers.get("content-type"))
+        body = decode_body(await read_body(request, config.max_body_bytes), kind)
+        req = parse_act(body, engine.spec, max_rows=config.max_batch_rows)
+        result = await serve_act(req, request_id=body.get("request_id"), t0=t0)
         return _respond(result.to_payload(), request, kind)
 
-    @app.post("/transitions", openapi_extra=transitions_openapi(engine.spec), summary="Ingest chunk transitions")
+    openpi = OpenpiEndpoint(act=serve_act, describe=engine.describe, spec=engine.spec, metrics=metrics,
+                            max_rows=config.max_batch_rows, max_frame_bytes=config.max_body_bytes)  # fmt: skip
+
+    @app.websocket("/")
+    async def openpi_websocket(websocket: WebSocket) -> None:
+        await openpi(websocket)
+
+    @app.post("/transitions", summary="Ingest chunk transitions")
     async def transitions(request: Request) -> Response:
         if sink is None:
             raise RequestError(404, "", "this server has no replay store (start it with a Redis)")
@@ -223,7 +278,7 @@ def create_app(
             health.redis_failed(e)
             metrics.redis_up.set(0)
             metrics.transitions_rejected.labels("store_unavailable").inc(len(fields["action"]))
-            return JSONResponse({"detail": f"replay store unavailable, retry: {e}", "field": ""}, status_code=503)
+            return JSONResponse(ErrorBody(f"replay store unavailable, retry: {e}").to_payload(), status_code=503)
         health.redis_succeeded()
         metrics.redis_up.set(1)
         metrics.transitions_accepted.labels("online").inc(result.accepted)
@@ -241,7 +296,7 @@ def create_app(
             if v not in known:
                 metrics.transitions_rejected.labels("unknown_version").inc(len(versions))
                 raise RequestError(
-                    422, "policy_version", f"version {v} was never served and is not in the weight store"
+                    409, "policy_version", f"version {v} was never served and is not in the weight store"
                 )
 
     @app.get("/v1/policy", summary="The served policy: shapes, action groups, exploration, version")

@@ -100,6 +100,8 @@ class PolicyEngine:
             "denoise_steps": self.spec.denoise_steps,
             "use_rgb": self.spec.use_rgb,
             "image_size": self.spec.image_size,
+            "cameras": ["rgb"] if self.spec.use_rgb else [],  # the observation's image fields
+            "prompt_required": False,  # these policies read no instruction
             "groups": agent.model.action_groups.to_dict(),
             "exploration": agent.exploration.to_dict(),
             # the policy's action space: policy = (env - mean) / std; latents live there

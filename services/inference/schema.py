@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from structrl.api import FLOAT32_MAX, ErrorBody
 from structrl.wire import WireError, unpackb
 
 JSON = "application/json"
@@ -36,7 +37,7 @@ class RequestError(Exception):
         self.message = message
 
     def body(self) -> dict:
-        return {"detail": str(self), "field": self.field}
+        return ErrorBody(str(self), self.field).to_payload()
 
 
 def invalid(field: str, message: str) -> RequestError:
@@ -88,6 +89,15 @@ def as_map(value: object, field: str) -> dict:
 
 
 _KINDS = {"float": "fc", "int": "iu", "bool": "b", "uint8": "u"}
+_LEAF_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "uint8": (int,)}
+
+
+def _leaf_types(value: list) -> set[type]:
+    """The Python types of a (rectangular) nested list's leaves. numpy folds booleans into numbers
+    and numbers past int64 into objects, so a list's dtype alone cannot tell what was sent."""
+    if value and isinstance(value[0], list):
+        return set().union(*(_leaf_types(v) for v in value))
+    return set(map(type, value))
 
 
 def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -107,6 +117,16 @@ def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -
             arr = np.array(value)
         except ValueError:
             raise invalid(field, "ragged or malformed nested list") from None
+        if isinstance(value, list) and arr.dtype.kind in "biufO":
+            wrong = _leaf_types(value) - set(_LEAF_TYPES[kind])
+            if wrong:
+                got = "booleans" if bool in wrong else ", ".join(sorted(t.__name__ for t in wrong))
+                raise invalid(field, f"expected {kind} values, got {got}")
+            if arr.dtype.kind == "O" and kind == "float":  # integers past int64: as floats
+                try:
+                    arr = np.array(value, dtype=np.float64)
+                except OverflowError:
+                    raise invalid(field, f"values must lie within float32's range (|x| <= {FLOAT32_MAX:.8g})") from None
         allowed = {"float": "fiu", "int": "iu", "bool": "b", "uint8": "iu"}[kind]
         if arr.dtype.kind not in allowed or (arr.size == 0 and arr.ndim != len(shape)):
             got = {"b": "booleans", "U": "strings", "O": "mixed or ragged values"}.get(arr.dtype.kind, str(arr.dtype))
@@ -118,11 +138,12 @@ def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -
         want = "[" + ", ".join("N" if d is None else str(d) for d in shape) + "]"
         raise invalid(field, f"expected shape {want}, got {list(arr.shape)}")
     if kind == "float":
-        arr = arr.astype(np.float32, copy=False)
         if not np.isfinite(arr).all():
             bad = np.argwhere(~np.isfinite(arr))[0].tolist()
             raise invalid(field, f"values must be finite (NaN or Inf at index {bad})")
-        return arr
+        if arr.dtype.itemsize > 4 and (np.abs(arr) > FLOAT32_MAX).any():  # would round to Inf or to the max
+            raise invalid(field, f"values must lie within float32's range (|x| <= {FLOAT32_MAX:.8g})")
+        return arr.astype(np.float32, copy=False)
     dtype = {"int": np.int64, "bool": np.bool_, "uint8": np.uint8}[kind]
     return arr.astype(dtype, copy=False)
 

@@ -311,7 +311,8 @@ BAD_TRANSITIONS = [
     ("float done", lambda b: {**b, "done": np.zeros(3, np.float32)}, 422, "done"),
     ("ids count", lambda b: {**b, "transition_id": ["a"]}, 422, "transition_id"),
     ("empty id", lambda b: {**b, "transition_id": ["a", "", "c"]}, 422, "transition_id[1]"),
-    ("unknown version", lambda b: {**b, "policy_version": np.array([0, 0, 99])}, 422, "policy_version"),
+    # well-formed, but citing a version the server cannot vouch for: a conflict with its state
+    ("unknown version", lambda b: {**b, "policy_version": np.array([0, 0, 99])}, 409, "policy_version"),
     ("latent without index", lambda b: {k: v for k, v in b.items() if k != "latent_index"}, 422, "latent_index"),
     ("steps out of range", lambda b: {**b, "steps": np.array([0, 5, 5])}, 422, "steps"),
     ("state is a string", lambda b: {**b, "observation": {"state": "zeros"}}, 422, "observation.state"),
