@@ -51,6 +51,7 @@ class TrainConfig:
     # segments (of segment_chunks chunks) per PPO update: 24 x 32 chunks = 768 chunk transitions;
     # 8 (256 transitions) left the gradient noise-dominated on PushCube (docs/RESULTS.md)
     segments_per_update: int = 24
+
     total_env_steps: int = 20_000
     max_iterations: int | None = None
     eval_every: int = 10  # iterations

@@ -30,6 +30,7 @@ class PPOConfig:
     # bootstrapped at the time limit, a PushCube critic kept growing (V 9 -> 164 in 60 updates
     # while episode returns stayed ~16) and the success curve was unstable (docs/RESULTS.md)
     gamma: float = 0.95
+
     lam: float = 0.95
     clip: float = 0.2
     # None: an unclipped value loss. Clipping V to old +- 0.2 lets a fresh critic move 0.2 per
@@ -42,6 +43,7 @@ class PPOConfig:
     # the action-space log-prob is sharp at small sigma (d log p / d x0 ~ 1 / sigma^2): small
     # actor steps, as in the paper's tables (5e-6 to 2e-5)
     actor_lr: float = 5e-6
+
     value_lr: float = 3e-4
     noise_lr: float = 1e-4
     max_grad_norm: float = 1.0
