@@ -113,7 +113,10 @@ def test_the_stack_learns_from_robot_sim_survives_faults_and_stops_clean(pick_ch
         version_before = weights.latest_version()
         restart(str(d), "learner")
         _wait(lambda: (weights.latest_version() or 0) > version_before, "the restarted learner did not publish")
-        log = (d / "logs" / "learner.log").read_text()
+        # the learner logs its start after its first publish and its metrics endpoint
+        learner_log = d / "logs" / "learner.log"
+        _wait(lambda: "resumed from /" in learner_log.read_text(), "the restarted learner did not log its resume")
+        log = learner_log.read_text()
         assert log.count("(resumed from None)") == 1 and "resumed from /" in log, log[-2000:]
         assert online.inserts() == before
 
