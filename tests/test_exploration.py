@@ -291,8 +291,8 @@ def test_flow_sde_structured_uses_ar1_noise():
         assert abs(lag_corr(plain[:, :, dims], 1)) < tol, name
 
 
-def test_unknown_scheme():
-    with pytest.raises(ValueError, match="unknown exploration scheme 'ppo'"):
+def test_unknown_method():
+    with pytest.raises(ValueError, match="unknown method 'ppo'"):
         make_scheme("ppo", tiny_model(), denoise_steps=4)
 
 

@@ -45,7 +45,7 @@ from structrl.registry import Registry
 
 # The paper's comparisons (Sec. 5, ablation b).
 METHODS: Registry[Method] = Registry(
-    "exploration scheme",
+    "method",
     {
         "structrl": Method(ActionSpaceScheme, "structured"),
         "gaussian": Method(ActionSpaceScheme, "gaussian"),
