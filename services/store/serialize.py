@@ -1,10 +1,13 @@
 """Serialisation for everything that crosses a process boundary: never pickle.
 
-Two formats, both safe to decode from an untrusted peer:
+Three formats, all safe to decode from an untrusted peer:
 - `pack_arrays` / `unpack_arrays`: a msgpack map of named numpy arrays, each stored as
   (dtype name, shape, raw little-endian bytes), plus a JSON-like `meta` map. Used for rollout
-  batches and replay records (numpy on both sides, no torch needed by a robot client);
-  `pack_rows` packs one such record per row of a batch.
+  batches (numpy on both sides, no torch needed by a robot client); `pack_rows` packs one such
+  message per row of a batch.
+- `RecordLayout`: fixed-size binary records, every field at a fixed byte offset (little-endian,
+  C order), for the replay ring: n rows are n * record_bytes bytes, packed and unpacked with one
+  numpy structured-array copy per field and no per-row work.
 - `pack_tensors` / `unpack_tensors`: safetensors bytes for torch weight dicts.
 
 Wire layout of `pack_arrays` (format 1):
@@ -14,12 +17,13 @@ Wire layout of `pack_arrays` (format 1):
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import msgpack
 import numpy as np
 
-from structrl.wire import WireError, decode_array, encode_array
+from structrl.wire import DTYPES, WireError, decode_array, encode_array
 
 if TYPE_CHECKING:  # torch is imported where tensors are packed, so array-only users stay light
     import torch
@@ -94,6 +98,69 @@ def unpack_arrays(data: bytes) -> tuple[dict[str, np.ndarray], dict]:
     if not isinstance(meta, dict):
         raise SerializationError(f"field 'meta' must be a map, got {type(meta).__name__}")
     return {name: decode_array(name, entry) for name, entry in arrays.items()}, meta
+
+
+# field -> (dtype name, per-row shape): what one row of a record holds
+Schema = dict[str, tuple[str, tuple[int, ...]]]
+
+
+@dataclass(frozen=True)
+class RecordLayout:
+    """Fixed-size records of the fields of `schema`, in name order, packed without padding.
+
+    Row i of a batch is bytes [i * record_bytes, (i + 1) * record_bytes) of the packed data;
+    field f of a row sits at `offsets[f]` as little-endian C-order values of its dtype. A layout
+    whose fields hold no bytes still takes one byte per row, so every row has an address.
+    """
+
+    schema: Schema
+    names: tuple[str, ...] = field(init=False)
+    dtype: np.dtype = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        names = tuple(sorted(self.schema))
+        formats, offsets, offset = [], [], 0
+        for name in names:
+            dtype_name, shape = self.schema[name]
+            if dtype_name not in DTYPES:
+                raise SerializationError(f"field {name!r}: dtype {dtype_name} is not supported")
+            wire = DTYPES[dtype_name].newbyteorder("<") if DTYPES[dtype_name].itemsize > 1 else DTYPES[dtype_name]
+            formats.append((wire, tuple(shape)))
+            offsets.append(offset)
+            offset += wire.itemsize * int(np.prod(shape, dtype=np.int64))
+        dtype = np.dtype({"names": list(names), "formats": formats, "offsets": offsets, "itemsize": max(offset, 1)})
+        object.__setattr__(self, "names", names)
+        object.__setattr__(self, "dtype", dtype)
+
+    @property
+    def record_bytes(self) -> int:
+        return self.dtype.itemsize
+
+    def pack(self, arrays: Mapping[str, np.ndarray]) -> bytes:
+        """The records of `arrays` (every field of the schema, leading axis = rows) as one bytes object."""
+        n = None
+        for name in self.names:
+            a = arrays[name]
+            if a.shape[1:] != self.schema[name][1] or (n is not None and a.shape[0] != n):
+                raise SerializationError(f"field {name!r}: shape {list(a.shape)} does not fit the layout")
+            n = a.shape[0]
+        rows = np.zeros(n or 0, self.dtype)
+        for name in self.names:
+            rows[name] = arrays[name]
+        return rows.tobytes()
+
+    def unpack(self, data: bytes | bytearray | memoryview, rows: int) -> dict[str, np.ndarray]:
+        """Native-endian, contiguous, writable arrays [rows, ...] of `rows` packed records."""
+        if len(data) != rows * self.record_bytes:
+            raise SerializationError(
+                f"{len(data)} bytes are not {rows} records of {self.record_bytes} bytes (truncated or corrupt?)"
+            )
+        return self.columns(np.frombuffer(data, self.dtype, count=rows))
+
+    def columns(self, records: np.ndarray) -> dict[str, np.ndarray]:
+        """The fields of a structured array of this layout's records, as native-endian, contiguous,
+        writable arrays (one copy per field: no work per record)."""
+        return {name: records[name].astype(DTYPES[self.schema[name][0]], order="C") for name in self.names}
 
 
 def pack_tensors(tensors: Mapping[str, torch.Tensor]) -> bytes:

@@ -1,0 +1,153 @@
+"""Camera images in the replay: field names, per-camera codecs, encoding on write, decoding on sample.
+
+A transition's images are fields named `obs_images/<camera>` and `next_obs_images/<camera>`
+(the observation's `images` map flattened like `obs_state`), each uint8 [H, W, 3] RGB. The
+replay stores every such field compressed with its camera's `ImageCodec`:
+- `png`: lossless (decoded bytes equal the input), zlib level 1 (decoding costs the same at any
+  level; level 1 encodes several times faster than the default 6 for ~15 % more bytes);
+- `jpeg` at a `quality` from 1 to 100: lossy, 4:4:4 chroma (no subsampling, which costs small
+  images their colour edges). At quality 90 the tests hold smooth rendered scenes to a PSNR of
+  at least 35 dB; lower qualities give fewer bytes and more error.
+The files are standard PNG / JPEG (RGB), readable by any image library. Codec and quality are
+part of the buffer's schema, so every writer of a buffer encodes a camera the same way and a
+reader learns how to decode from Redis. Decoding never runs anything a stored value names: the
+format is the one of the schema, checked against the file's signature.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from services.store.serialize import SerializationError
+
+IMAGE_FIELD = re.compile(r"(?:obs|next_obs)_images/(?P<camera>[A-Za-z0-9][A-Za-z0-9_.-]{0,63})")
+_SIGNATURES = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
+PNG_LEVEL = 1
+
+
+def image_camera(field: str) -> str | None:
+    """The camera of an image field name (`obs_images/wrist` -> `wrist`), None for any other field."""
+    m = IMAGE_FIELD.fullmatch(field)
+    return m.group("camera") if m else None
+
+
+@dataclass(frozen=True)
+class ImageCodec:
+    """How one camera's images are stored: `png` (lossless) or `jpeg` at `quality` (lossy)."""
+
+    format: Literal["png", "jpeg"] = "png"
+    quality: int = 90  # jpeg only: 1 (smallest, most error) to 100
+
+    def __post_init__(self) -> None:
+        if self.format not in _SIGNATURES:
+            raise ValueError(f"image codec must be 'png' or 'jpeg', got {self.format!r}")
+        if not 1 <= self.quality <= 100:
+            raise ValueError(f"jpeg quality must lie in [1, 100], got {self.quality}")
+
+    @property
+    def lossless(self) -> bool:
+        return self.format == "png"
+
+    def describe(self) -> list:
+        """The schema's text for this codec: ["png"] or ["jpeg", quality]."""
+        return ["png"] if self.lossless else ["jpeg", self.quality]
+
+    @classmethod
+    def parse(cls, text: Sequence) -> ImageCodec:
+        return cls("png") if list(text) == ["png"] else cls("jpeg", int(text[1]))
+
+    def encode(self, image: np.ndarray) -> bytes:
+        """One uint8 [H, W, 3] RGB image as PNG or JPEG bytes."""
+        import cv2  # only buffers with cameras need OpenCV
+
+        bgr = np.ascontiguousarray(image[..., ::-1])  # OpenCV writes BGR; the file holds RGB
+        if self.lossless:
+            params = [cv2.IMWRITE_PNG_COMPRESSION, PNG_LEVEL]
+        else:
+            params = [cv2.IMWRITE_JPEG_QUALITY, self.quality, cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                      cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]  # fmt: skip
+        ok, buf = cv2.imencode(".png" if self.lossless else ".jpg", bgr, params)
+        if not ok:
+            raise SerializationError(f"{self.format} encoding of a {list(image.shape)} image failed")
+        return buf.tobytes()
+
+    def decode(self, data: bytes | memoryview, shape: tuple[int, ...], name: str) -> np.ndarray:
+        """The uint8 [H, W, 3] RGB image of `data`; SerializationError naming `name` unless it is this
+        codec's format at `shape`."""
+        import cv2
+
+        if bytes(data[: len(_SIGNATURES[self.format])]) != _SIGNATURES[self.format]:
+            raise SerializationError(f"field {name!r}: stored bytes are not a {self.format} image")
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+        if image is None or image.shape != tuple(shape):
+            got = None if image is None else list(image.shape)
+            raise SerializationError(f"field {name!r}: decoded image {got} is not {list(shape)} (corrupt?)")
+        return image
+
+
+class ImageCoder:
+    """Encodes and decodes the image fields of a schema, on `threads` threads (OpenCV releases the
+    GIL while it works, so a sampler decoding a minibatch on two threads takes about half as long).
+
+    One stored value per transition holds all its images: a little-endian uint32 length per image
+    field (in name order), then the files one after another. A sampler decodes each stored value
+    once, however often a minibatch drew it.
+    """
+
+    def __init__(self, fields: Mapping[str, tuple[tuple[int, ...], ImageCodec]], *, threads: int = 1) -> None:
+        if threads < 1:
+            raise ValueError(f"threads must be >= 1, got {threads}")
+        self.names = tuple(sorted(fields))
+        self.fields = dict(fields)
+        self.threads = threads
+        self._pool = ThreadPoolExecutor(threads, thread_name_prefix="replay-images") if threads > 1 else None
+
+    def _map(self, fn, items: list) -> list:
+        if self._pool is None or len(items) < 2:
+            return [fn(x) for x in items]
+        # a few large tasks rather than one per image: each task hand-off costs a lock round trip
+        step = -(-len(items) // self.threads)
+        parts = [items[i : i + step] for i in range(0, len(items), step)]
+        done = self._pool.map(lambda part: [fn(x) for x in part], parts)
+        return [y for part in done for y in part]
+
+    def encode_rows(self, arrays: Mapping[str, np.ndarray], rows: Sequence[int]) -> list[bytes]:
+        """One stored value per row in `rows`: the images of that transition, encoded."""
+
+        def encode(row: int) -> bytes:
+            files = [self.fields[name][1].encode(arrays[name][row]) for name in self.names]
+            header = np.asarray([len(f) for f in files], dtype="<u4").tobytes()
+            return b"".join([header, *files])
+
+        return self._map(encode, list(rows))
+
+    def decode_values(self, values: Sequence[bytes]) -> dict[str, np.ndarray]:
+        """Stacked [n, H, W, 3] arrays per image field of `n` stored values."""
+        k = len(self.names)
+        out = {name: np.empty((len(values), *self.fields[name][0]), np.uint8) for name in self.names}
+
+        def decode(i: int) -> None:
+            view = memoryview(values[i])
+            if len(view) < 4 * k:
+                raise SerializationError(f"stored images of {len(view)} bytes have no header of {k} lengths")
+            lengths = np.frombuffer(view[: 4 * k], "<u4").tolist()
+            if 4 * k + sum(lengths) != len(view):
+                raise SerializationError("stored images do not match their length header (truncated or corrupt?)")
+            offset = 4 * k
+            for name, length in zip(self.names, lengths, strict=True):
+                shape, codec = self.fields[name]
+                out[name][i] = codec.decode(view[offset : offset + length], shape, name)
+                offset += length
+
+        self._map(decode, list(range(len(values))))
+        return out
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
