@@ -3,8 +3,9 @@
 Reads the replay buffers the inference server writes (`<replay>-online`, `<replay>-demo`),
 updates at the configured update-to-data ratio and publishes weights to the run's weight store,
 which `structrl serve --run RUN` follows. It needs the same Redis as the server ($REDIS_URL or
---redis-url). SIGTERM / Ctrl-C checkpoint and stop; a learner killed outright resumes from its
-newest checkpoint when started again with the same --run and --out-dir.
+--redis-url). SIGTERM or SIGINT (Ctrl-C) ends it after the update in progress: it checkpoints,
+prints its summary and exits with status 0 (a second signal stops at once). A learner killed
+outright resumes from its newest checkpoint when started again with the same --run and --out-dir.
 """
 
 from __future__ import annotations
@@ -12,13 +13,12 @@ from __future__ import annotations
 import json
 import logging
 import os
-import signal
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 from services.learner.awac import AWACLearnerConfig, AWACService
-from services.process import init_process
+from services.process import init_process, stop_on_signals
 from services.store import connect
 from services.store.keys import check_name
 from structrl.agent import ExplorationSpec
@@ -105,6 +105,29 @@ class AWACRunConfig(AWACOptions):
 
 
 def run_awac(cmd: AWACRunConfig) -> dict:
+    """Learn until max_updates, duration_s or a stop signal, checkpoint, print and return the summary
+    (after a signal, `Stopped` is raised once the summary is out)."""
+    with stop_on_signals() as stop:
+        service = _start(cmd)
+        t0 = time.monotonic()
+
+        def done() -> bool:
+            return stop.requested or (cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s)
+
+        with stop.deferred():  # a signal ends the loop between updates, and the checkpoint is still written
+            service.run(max_updates=cmd.max_updates, should_stop=done, log_every=cmd.log_every)
+            path = service.save()  # the checkpoint is local: it does not need Redis
+        sizes = service.replay_sizes()
+        summary = {"run": cmd.run, "critic_updates": service.learner.critic_updates,
+                   "actor_updates": service.learner.actor_updates, "version": service.version, "checkpoint": path,
+                   "online": sizes["online"], "demo": sizes["demo"]}  # fmt: skip
+        print(json.dumps(summary), flush=True)
+        stop.check()
+    return summary
+
+
+def _start(cmd: AWACRunConfig) -> AWACService:
+    """The learner service on the server's Redis, its metrics endpoint written as a Prometheus target."""
     init_process(torch_threads=cmd.torch_threads)
     logging.basicConfig(level="INFO", format="%(asctime)s %(name)s %(levelname)s %(message)s")
     url = cmd.redis_url or os.environ.get("REDIS_URL")
@@ -126,25 +149,6 @@ def run_awac(cmd: AWACRunConfig) -> dict:
         cmd.run_dir.mkdir(parents=True, exist_ok=True)
         sd = [{"targets": [f"127.0.0.1:{port}"], "labels": {"job": "structrl-awac", "run": cmd.run}}]
         (cmd.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
-    stop = {"flag": False}
-
-    def on_signal(signum, _frame) -> None:
-        stop["flag"] = True
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
     log.info("AWAC learner for run %s (resumed from %s), version %d, metrics on %s", cmd.run,
              service.resumed_from, service.version, port)  # fmt: skip
-    t0 = time.monotonic()
-
-    def should_stop() -> bool:
-        return stop["flag"] or (cmd.duration_s is not None and time.monotonic() - t0 > cmd.duration_s)
-
-    service.run(max_updates=cmd.max_updates, should_stop=should_stop, log_every=cmd.log_every)
-    path = service.save()  # the checkpoint is local: it does not need Redis
-    sizes = service.replay_sizes()
-    summary = {"run": cmd.run, "critic_updates": service.learner.critic_updates,
-               "actor_updates": service.learner.actor_updates, "version": service.version, "checkpoint": path,
-               "online": sizes["online"], "demo": sizes["demo"]}  # fmt: skip
-    print(json.dumps(summary))
-    return summary
+    return service

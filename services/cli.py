@@ -13,6 +13,10 @@ Configs validate in `__post_init__` and inputs (demos, checkpoints) are checked 
 opened, before any work: a ValueError from either is reported as one line, `structrl <cmd>:
 error: <message>`, with exit status 2 (STRUCTRL_DEBUG=1 raises it instead). Progress goes to the
 terminal; results go to files whose paths are printed.
+
+SIGTERM and SIGINT (Ctrl-C) stop every subcommand the same way (`services.process.stop_on_signals`):
+what it started is stopped on the way out (`train` and `awac` finish the update in progress and
+checkpoint first), `structrl <cmd>: stopped by SIGTERM` goes to stderr and the exit status is 0.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import dataclasses
 import itertools
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -36,6 +41,7 @@ from services import awac_run, client_demo, robot_sim, stack
 from services import train as ppo_train
 from services.inference import server
 from services.plot import plot_runs
+from services.process import Stopped, stop_on_signals
 from structrl import dilution
 from structrl.checkpoint import load_checkpoint
 from structrl.data.demos import DemoConfig, generate_demos
@@ -275,7 +281,9 @@ class QuickstartConfig:
 
 
 def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
-    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run."""
+    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run.
+    A stop signal ends the stage in progress as that stage's own command would end, and the later
+    stages do not run; run it again to reuse the demos and resume SFT and training."""
     t0 = time.perf_counter()
     out = Path(cfg.out)
     demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", cfg.demos, 0)
@@ -386,16 +394,23 @@ def app() -> SubcommandApp:
 
 def main(argv: Sequence[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
-    try:
-        app().cli(prog="structrl", args=argv, description="StructRL: online RL for flow-matching robot policies.")
-    except ValueError as e:
-        # Configs validate in __post_init__ and inputs (demos, checkpoints) are checked when
-        # they are opened, before any work: report the message, not a traceback.
-        if os.environ.get("STRUCTRL_DEBUG"):
-            raise
-        command = " ".join(itertools.takewhile(lambda a: not a.startswith("-"), argv))
-        print(f"structrl {command}: error: {e}", file=sys.stderr)
-        raise SystemExit(2) from None
+    command = " ".join(itertools.takewhile(lambda a: not a.startswith("-"), argv))
+    with stop_on_signals() as stop:
+        try:
+            app().cli(prog="structrl", args=argv, description="StructRL: online RL for flow-matching robot policies.")
+        except ValueError as e:
+            # Configs validate in __post_init__ and inputs (demos, checkpoints) are checked when
+            # they are opened, before any work: report the message, not a traceback.
+            if os.environ.get("STRUCTRL_DEBUG"):
+                raise
+            print(f"structrl {command}: error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
+        except KeyboardInterrupt as e:
+            # a requested stop, and what it started is stopped: status 0. Ray re-raises a
+            # handler's Stopped as a plain KeyboardInterrupt, so the signal is the one recorded.
+            signum = e.signum if isinstance(e, Stopped) else stop.signum or signal.SIGINT
+            print(f"structrl {command}: stopped by {signal.Signals(signum).name}", file=sys.stderr)
+            raise SystemExit(0) from None
 
 
 if __name__ == "__main__":

@@ -5,6 +5,10 @@ POST /act with a per-chunk seed drawn from the episode's seed, so the same episo
 the policy in-process (`structrl.evaluation.per_chunk_seeds`) see the same noise and reach the
 same outcome. With --transitions every episode's chunk transitions are posted to /transitions
 (ids derived from the episode seed and chunk index, so rerunning the demo ingests nothing twice).
+
+SIGTERM or SIGINT (Ctrl-C) stops it at once with exit status 0: the episode in progress is
+dropped (none of its transitions posted) and no report is written, since a report covers every
+seed it names.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from services.process import stop_on_signals
 from structrl.client import ActResult, ChunkTransition, PolicyClient, transitions_batch
 
 
@@ -63,6 +68,11 @@ class _Recorder:
 
 
 def run_client_demo(cfg: ClientDemoConfig) -> dict:
+    with stop_on_signals():
+        return _run(cfg)
+
+
+def _run(cfg: ClientDemoConfig) -> dict:
     from structrl.envs.maniskill import EnvSpec
     from structrl.evaluation import evaluate, per_chunk_seeds
 

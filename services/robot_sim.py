@@ -15,6 +15,10 @@ Faults: a server that does not answer is retried with backoff while the robot ho
 the next chunk is always requested for the current observation, so a chunk is never executed
 twice. Transitions wait in memory until the server acknowledges them (transition ids make the
 retries idempotent).
+
+SIGTERM or SIGINT (Ctrl-C) stops it between chunks: the chunk in flight is executed to its end,
+every executed chunk is posted, the report (--out) is written with `stopped_by`, and it exits with
+status 0. While the server does not answer, or on a second signal, it stops at once.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from services.process import StopSignals, stop_on_signals
 from structrl.backoff import Backoff
 from structrl.client import ChunkTransition, PolicyClient, PolicyServerError, transitions_batch
 
@@ -68,13 +73,16 @@ class _Pending:
 
 
 class RobotSim:
-    def __init__(self, cmd: RobotSimConfig, client: PolicyClient, *, sleep=time.sleep) -> None:
+    def __init__(
+        self, cmd: RobotSimConfig, client: PolicyClient, *, sleep=time.sleep, stop: StopSignals | None = None
+    ) -> None:
         from structrl.envs.experts import CORRECTORS
         from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 
         self.cmd = cmd
         self.client = client
         self.sleep = sleep
+        self.stop = stop or StopSignals()  # checked between chunks (and between retries)
         # before the first call: a server that is not up yet is retried (and counted)
         self.stats = {"episodes": 0, "successes": 0, "chunks": 0, "intervened_chunks": 0, "safety_stops": 0,
                       "acknowledged": 0, "duplicates": 0, "act_retries": 0, "post_retries": 0}  # fmt: skip
@@ -111,6 +119,7 @@ class RobotSim:
             except httpx.TransportError:
                 pass
             self.stats[f"{what}_retries"] += 1
+            self.stop.check()  # a requested stop does not wait for the server
             backoff.sleep(self.sleep)
 
     def flush(self) -> None:
@@ -141,12 +150,15 @@ class RobotSim:
         c, d = self.info["chunk_size"], self.info["action_dim"]
         steps = 0
         operator_left = 0
-        success = terminated = truncated = stopped = False
+        success = terminated = truncated = stopped = interrupted = False
         rows: list[ChunkTransition] = []
         episode_rows: list[ChunkTransition] = []
         tick = time.monotonic()
         k = 0
         while not (terminated or truncated or stopped):
+            if self.stop.requested:  # between chunks: the robot holds still
+                interrupted = True
+                break
             out = self._retry(self.client.act, obs["state"][0], explore=cmd.explore, seed=int(self.rng.integers(2**62)))
             chunk = out.action.reshape(c, d)
             tick = max(tick, time.monotonic())  # after a stall, do not rush through a backlog of steps
@@ -200,6 +212,8 @@ class RobotSim:
             rows = [replace(r, demo=True) for r in episode_rows]
         self.pending.rows.extend(rows)
         self.flush()
+        if interrupted:  # not an episode: it neither succeeded nor failed
+            return {"seed": seed, "success": False, "steps": steps, "safety_stop": False, "interrupted": True}
         self.stats["episodes"] += 1
         self.stats["successes"] += success
         self.stats["safety_stops"] += stopped
@@ -219,20 +233,32 @@ class RobotSim:
 
 
 def run_robot_sim(cmd: RobotSimConfig) -> dict:
+    with stop_on_signals() as stop:
+        result = _drive(cmd, stop)
+        stop.check()
+    return result
+
+
+def _drive(cmd: RobotSimConfig, stop: StopSignals) -> dict:
     client = PolicyClient(cmd.url, token=os.environ.get("STRUCTRL_API_TOKEN"), timeout=cmd.timeout, retries=0)
-    sim = RobotSim(cmd, client)
     episodes = []
     try:
-        for i in range(cmd.episodes):
-            episodes.append(sim.episode(cmd.seed + i))
-            e = episodes[-1]
-            print(f"episode seed {e['seed']}: success {e['success']}, {e['steps']} steps"
-                  f"{', safety stop' if e['safety_stop'] else ''}", flush=True)  # fmt: skip
+        sim = RobotSim(cmd, client, stop=stop)
+        try:
+            with stop.deferred():  # acted on between chunks (RobotSim.episode)
+                for i in range(cmd.episodes):
+                    e = sim.episode(cmd.seed + i)
+                    if e.get("interrupted"):
+                        break
+                    episodes.append(e)
+                    print(f"episode seed {e['seed']}: success {e['success']}, {e['steps']} steps"
+                          f"{', safety stop' if e['safety_stop'] else ''}", flush=True)  # fmt: skip
+        finally:
+            sim.close()
     finally:
-        sim.close()
         client.close()
     result = {**sim.stats, "success_rate": sim.stats["successes"] / max(1, sim.stats["episodes"]),
-              "episodes_detail": episodes}  # fmt: skip
+              "episodes_detail": episodes, "stopped_by": stop.name}  # fmt: skip
     if cmd.out:
         Path(cmd.out).parent.mkdir(parents=True, exist_ok=True)
         Path(cmd.out).write_text(json.dumps(result, indent=2))

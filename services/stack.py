@@ -7,6 +7,12 @@ log under `<dir>/logs/`; ports are picked free on 127.0.0.1 and written with the
 command lines to `<dir>/stack.json`, which `down` reads to stop exactly these processes
 (SIGTERM, then SIGKILL after a grace period) and checks that none is left, and `restart` reads
 to start one service again as it was.
+
+The stack outlives `stack up` by design (its processes are in sessions of their own, so neither
+Ctrl-C nor a hangup of the terminal reaches them); `stack down` stops it. A SIGTERM or SIGINT
+that reaches `stack up` before every service answers stops the ones it started, as a failure to
+start does. On SIGTERM Redis flushes its append-only file, the learner checkpoints and the
+inference server finishes the requests in flight.
 """
 
 from __future__ import annotations
@@ -26,8 +32,10 @@ import tyro
 import yaml
 
 from services.awac_run import AWACOptions
+from services.process import stop_on_signals
 from services.store.keys import check_name
 from services.store.local_redis import free_port
+from services.store.memory import DEFAULT_MAXMEMORY, EVICTION_POLICY, parse_bytes
 from structrl.checkpoint import is_checkpoint
 
 Service = Literal["redis", "learner", "inference", "prometheus"]
@@ -45,12 +53,15 @@ class StackUpConfig:
     # the learner's options; their flags are the stack's own (--sigma, not --learner.sigma)
     learner: Annotated[AWACOptions, tyro.conf.arg(name="")] = field(default_factory=AWACOptions)
     inference_port: int = 0  # 0: a free port
+    # Redis's memory budget ("2gb", "512mb"); past it writes are refused, nothing is evicted
+    redis_maxmemory: str = DEFAULT_MAXMEMORY
     prometheus: bool = True
     scrape_interval_s: float = 2.0
     timeout_s: float = 120.0  # wait this long for every service to answer
 
     def __post_init__(self) -> None:
         check_name("--run", self.run)
+        parse_bytes(self.redis_maxmemory)
         if not is_checkpoint(self.checkpoint):
             raise ValueError(f"stack up needs --checkpoint pointing at a checkpoint, got {self.checkpoint}")
         if self.prometheus and shutil.which("prometheus") is None:
@@ -169,8 +180,10 @@ def _prometheus_config(root: Path, run: str, inference: str, learner_targets: Pa
     return path
 
 
+@stop_on_signals()
 def up(cfg: StackUpConfig) -> dict:
-    """Start every service (stopping the ones already started if one fails); returns the stack's state."""
+    """Start every service (stopping the ones already started if one fails or a stop signal
+    arrives first); returns the stack's state."""
     from services.store import connect
 
     root = Path(cfg.dir)
@@ -192,7 +205,8 @@ def up(cfg: StackUpConfig) -> dict:
         (root / "redis").mkdir(exist_ok=True)
         redis_args = ["redis-server", "--bind", "127.0.0.1", "--port", str(redis_port), "--dir",
                       str((root / "redis").resolve()), "--appendonly", "yes", "--appendfsync", "everysec",
-                      "--protected-mode", "yes"]  # fmt: skip
+                      "--protected-mode", "yes", "--maxmemory", str(parse_bytes(cfg.redis_maxmemory)),
+                      "--maxmemory-policy", EVICTION_POLICY]  # fmt: skip
         _spawn("redis", redis_args, root, state)
         save()
         client = connect(redis_url)
@@ -228,7 +242,7 @@ def up(cfg: StackUpConfig) -> dict:
             save()
             _wait(_answers(f"{state['prometheus_url']}/-/ready"), "Prometheus", cfg.timeout_s, pids)
     except BaseException:
-        down(cfg.dir)
+        down(cfg.dir)  # shielded: a signal now must not leave half the stack running
         raise
     return state
 
@@ -244,7 +258,13 @@ def status(directory: str) -> dict:
 
 
 def down(directory: str, *, grace_s: float = 15.0) -> dict:
-    """Stop every process of the stack in `directory`; returns what was stopped."""
+    """Stop every process of the stack in `directory`; returns what was stopped. A signal on the way
+    does not cut it short."""
+    with stop_on_signals() as stop, stop.shielded():
+        return _down(directory, grace_s)
+
+
+def _down(directory: str, grace_s: float) -> dict:
     state = status(directory)
     pids: dict[str, int] = state.get("pids", {})
     for name in reversed(ORDER):

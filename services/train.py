@@ -8,6 +8,11 @@ writes their addresses (from Redis) to <run_dir>/prometheus_targets.json for fil
 
 Locally (`ray.init()` on this machine, a redis-server it starts itself) or on a cluster
 (`RAY_ADDRESS`, `REDIS_URL`; `ray job submit -- structrl train ...`).
+
+SIGTERM or SIGINT (Ctrl-C) ends a run after the update in progress: a final checkpoint and
+summary.json are written, the run is marked "stopped" in the registry, and the actors, a local
+Ray and a local redis-server are stopped; the same command resumes it. A second signal stops at
+once (the newest periodic checkpoint stays).
 """
 
 from __future__ import annotations
@@ -24,10 +29,11 @@ import numpy as np
 
 from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.presets import TASKS, method
-from services.process import init_process
+from services.process import StopSignals, init_process, keep_signal_handlers, stop_on_signals
 from services.rollout.worker import RolloutWorker, WorkerConfig
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
+from services.store.memory import DEFAULT_MAXMEMORY, parse_bytes
 from services.store.retry import UNREACHABLE, RedisRetry, require_redis
 from structrl.checkpoint import load_checkpoint
 from structrl.envs.maniskill import EnvSpec
@@ -67,6 +73,8 @@ class TrainConfig:
     run_id: str | None = None  # default: <method>-<task>-s<seed>
     out_dir: str = "runs/train"
     redis_url: str | None = None  # default: $REDIS_URL, else a local redis-server
+    # the local redis-server's memory budget ("2gb", "512mb"): past it writes are refused, nothing is evicted
+    redis_maxmemory: str = DEFAULT_MAXMEMORY
     ray_address: str | None = None  # default: $RAY_ADDRESS, else a local Ray
     torch_threads: int = 1
     tensorboard: bool = True
@@ -83,6 +91,7 @@ class TrainConfig:
             raise ValueError("envs_per_worker must be >= 1")
         if self.eval_every < 1 or self.checkpoint_every < 1:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
+        parse_bytes(self.redis_maxmemory)
 
 
 @dataclass
@@ -155,6 +164,7 @@ class Trainer:
         self.run_dir = Path(cfg.out_dir) / self.run_id
         self.stack = ExitStack()
         self.run: Run | None = None
+        self._registry: RunRegistry | None = None  # once the run is registered
         self._started_ray = False
 
     # -- infrastructure ----------------------------------------------------------------------
@@ -164,7 +174,8 @@ class Trainer:
             require_redis(url, source="--redis-url" if self.cfg.redis_url else "REDIS_URL")
             return url
         # durable across restarts of this command, so a resumed run keeps its weight versions
-        return self.stack.enter_context(local_redis_server(data_dir=self.run_dir / "redis", persistent=True))
+        return self.stack.enter_context(local_redis_server(data_dir=self.run_dir / "redis", persistent=True,
+                                                           maxmemory=self.cfg.redis_maxmemory))
 
     def _ray(self) -> None:
         import ray
@@ -172,14 +183,16 @@ class Trainer:
         if ray.is_initialized():
             return
         address = self.cfg.ray_address or os.environ.get("RAY_ADDRESS")
-        if address:
-            ray.init(address=address, logging_level="WARNING")
-        else:
-            # address="local": a new local instance, never a `ray start` cluster found on the machine
-            ray.init(
-                address="local", num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False, logging_level="WARNING"
-            )
-        self._started_ray = True
+        # ray.init sets a SIGTERM handler of its own (exit at once); this process keeps its own, so a
+        # SIGTERM stops the run as a Ctrl-C does
+        self._started_ray = True  # before init: a stop during it still shuts down what it started
+        with keep_signal_handlers():
+            if address:
+                ray.init(address=address, logging_level="WARNING")
+            else:
+                # address="local": a new local instance, never a `ray start` cluster found on the machine
+                ray.init(address="local", num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False,
+                         logging_level="WARNING")  # fmt: skip
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Run:
@@ -193,6 +206,7 @@ class Trainer:
         config_json = json.loads(json.dumps(asdict(cfg), default=str))
         with contextlib.suppress(Exception):  # an existing run (resume) keeps its record
             registry.create(self.run_id, config_json)
+        self._registry = registry
         registry.set_status(self.run_id, "running")
         (self.run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
 
@@ -300,11 +314,23 @@ class Trainer:
         self.check_workers()
         return ray.get(self.run.learner.step.remote())
 
-    def run_loop(self) -> dict:
+    def run_loop(self, *, stop: StopSignals | None = None) -> dict:
+        """Update until the env-step budget (or max_iterations) is spent, evaluating and
+        checkpointing on the way; returns the run's summary (also in summary.json and the registry).
+
+        With `stop` (from `stop_on_signals`), a SIGTERM or SIGINT ends the loop after the update in
+        progress: the evaluations done so far are recorded, a final checkpoint and summary.json are
+        written, the run is marked "stopped" and `Stopped` is raised. A second signal stops at once.
+        """
+        stop = stop or StopSignals()  # never requested: the loop runs to its budget
+        run = self.run or self.start()
+        with stop.deferred():  # from here a signal ends the loop between updates, never inside one
+            return self._loop(run, stop)
+
+    def _loop(self, run: Run, stop: StopSignals) -> dict:
         import ray
 
         cfg = self.cfg
-        run = self.run or self.start()
         tb = self._tensorboard()
         history = (self.run_dir / "history.jsonl").open("a")
         evals = (self.run_dir / "evals.jsonl").open("a")
@@ -320,7 +346,7 @@ class Trainer:
         t_start, steps_start = time.perf_counter(), state["env_steps"]
         stats = {"env_steps": state["env_steps"], "iteration": state["iteration"], "version": state["version"]}
         try:
-            while stats["env_steps"] < cfg.total_env_steps and (
+            while not stop.requested and stats["env_steps"] < cfg.total_env_steps and (
                 cfg.max_iterations is None or stats["iteration"] < cfg.max_iterations
             ):
                 stats = self.iterate()
@@ -343,26 +369,51 @@ class Trainer:
                     f"| eval {last_eval:.2f} | {rate:5.0f} steps/s | v{stats['version']} "
                     f"| kl {stats.get('approx_kl', 0):.3f} | sigma {stats.get('sigma_mean', 0):.3f}"
                 )
-            self._queue_eval(pending, stats["env_steps"], stats["version"], seeds)
+            if not stop.requested:  # the final evaluation; a stopped run keeps the ones done
+                self._queue_eval(pending, stats["env_steps"], stats["version"], seeds)
             path = ray.get(run.learner.save.remote())
-            last_eval = self._drain(pending, evals, tb, block=True, last=last_eval)
+            last_eval = self._drain(pending, evals, tb, block=not stop.requested, last=last_eval)
+            status = "stopped" if stop.requested else "finished"
             summary = {"run_id": self.run_id, "task": self.task, "method": cfg.method, "seed": cfg.seed,
                        "env_steps": stats["env_steps"], "iterations": stats["iteration"],
                        "version": stats["version"], "final_eval_success": last_eval, "checkpoint": path,
-                       "worker_restarts": run.restarts, "run_dir": str(self.run_dir)}  # fmt: skip
+                       "worker_restarts": run.restarts, "run_dir": str(self.run_dir),
+                       "status": status}  # fmt: skip
             (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))  # before Redis can stall
+            self._release(pending)
             self.redis(lambda: registry.update_summary(self.run_id, summary))
-            self.redis(lambda: registry.set_status(self.run_id, "finished"))
-            return summary
-        except BaseException:
+            self.redis(lambda: registry.set_status(self.run_id, status))
+        except BaseException as e:
             with contextlib.suppress(*UNREACHABLE):  # the error that ended the run is the one to see
-                registry.set_status(self.run_id, "failed")
+                self._release(pending)
+            self.mark_ended(e, stop)
             raise
         finally:
             history.close()
             evals.close()
             if tb is not None:
                 tb.close()
+        if stop.requested:
+            self.log(f"stopped by {stop.name} at iteration {stats['iteration']} ({stats['env_steps']} env steps); "
+                     f"checkpoint {path}")  # fmt: skip
+        stop.check()
+        return summary
+
+    def _release(self, pending: list) -> None:
+        """Unpin the versions of evaluations that will not run (the evaluator unpins the ones it loads)."""
+        while pending:
+            _, version, _ = pending.pop()
+            self._weights.unpin(version)
+
+    def mark_ended(self, error: BaseException, stop: StopSignals) -> None:
+        """Mark a run that `error` ended: "stopped" when a stop was requested (a signal, or Ctrl-C
+        as a KeyboardInterrupt), else "failed". One try: Redis may be what failed."""
+        if self._registry is None:
+            return
+        stopped = stop.requested or isinstance(error, KeyboardInterrupt)
+        with contextlib.suppress(*UNREACHABLE):
+            if self._registry.get(self.run_id)["status"] in ("created", "running"):
+                self._registry.set_status(self.run_id, "stopped" if stopped else "failed")
 
     def _queue_eval(self, pending: list, env_steps: int, version: int, seeds: list[int]) -> None:
         """Queue an evaluation of `version` unless it has one (the last iteration's periodic one,
@@ -374,13 +425,13 @@ class Trainer:
         if self._weights is None:
             self._weights = WeightStore(connect(self.run.redis_url), self.run_id)
         self.redis(lambda: self._weights.pin(version))
-        pending.append((env_steps, self.run.evaluator.evaluate.remote(version, seeds)))
+        pending.append((env_steps, version, self.run.evaluator.evaluate.remote(version, seeds)))
 
     def _drain(self, pending, evals, tb, *, block: bool, last: float) -> float:
         import ray
 
         while pending:
-            steps, ref = pending[0]
+            steps, _, ref = pending[0]
             ready, _ = ray.wait([ref], timeout=None if block else 0)
             if not ready:
                 break
@@ -429,12 +480,20 @@ def _jsonable(d: dict) -> dict:
 
 
 def train(cfg: TrainConfig, *, log=print) -> dict:
-    trainer = Trainer(cfg, log=log)
-    try:
-        trainer.start()
-        return trainer.run_loop()
-    finally:
-        trainer.close()
+    """Run `cfg` to its end; returns its summary. SIGTERM or SIGINT stop it (see `Trainer.run_loop`;
+    during start-up at once) and raise `Stopped`; either way the actors, a local Ray and a local
+    redis-server are stopped before this returns or raises."""
+    with stop_on_signals() as stop:
+        trainer = Trainer(cfg, log=log)
+        try:
+            trainer.start()
+            return trainer.run_loop(stop=stop)
+        except BaseException as e:
+            trainer.mark_ended(e, stop)  # a stop or failure during start-up; run_loop marks its own
+            raise
+        finally:
+            with stop.shielded():  # a signal now must not cut the shutdown of Ray and Redis short
+                trainer.close()
 
 
 __all__ = ["Evaluator", "TrainConfig", "Trainer", "train"]

@@ -26,7 +26,7 @@ from services.inference.engine import PolicyEngine
 from services.inference.follower import Health, WeightFollower
 from services.inference.ingest import TransitionSink
 from services.metrics import InferenceMetrics
-from services.process import init_process
+from services.process import init_process, stop_on_signals
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.keys import check_name
 from structrl.checkpoint import is_checkpoint
@@ -135,12 +135,17 @@ def build_app(cfg: ServeConfig, *, redis_url: str, api_token: str | None = None)
 
 
 def serve(cfg: ServeConfig) -> None:
-    """Run the server until interrupted."""
+    """Run the server until SIGTERM or SIGINT, which stop it gracefully (uvicorn finishes the
+    requests in flight), then its local redis-server (SHUTDOWN: the append-only file is flushed),
+    and raise `Stopped`."""
     import uvicorn
 
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     token = os.environ.get(TOKEN_ENV) or None
-    with ExitStack() as stack:
+    # uvicorn catches both signals while it serves, shuts down, puts the handlers it found back and
+    # raises the signal again: with ours in place that raises Stopped (uvicorn.run returns on it),
+    # and the ExitStack unwinds (with Python's default SIGTERM action the process would end first).
+    with stop_on_signals() as stop, ExitStack() as stack:
         url = cfg.redis_url or os.environ.get("REDIS_URL")
         if url is None:
             data = Path(cfg.out_dir) / "redis"
@@ -149,3 +154,4 @@ def serve(cfg: ServeConfig) -> None:
         app = build_app(cfg, redis_url=url, api_token=token)
         log.info("serving on http://%s:%d (auth %s)", cfg.host, cfg.port, "on" if token else "off")
         uvicorn.run(app, host=cfg.host, port=cfg.port, log_level=cfg.log_level, access_log=False)
+        stop.check()

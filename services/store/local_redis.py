@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import shutil
+import signal
 import socket
 import subprocess
 import tempfile
@@ -73,6 +74,17 @@ def _wait_ready(proc: subprocess.Popen, url: str, log: Path, timeout: float) -> 
         client.close()
 
 
+def _start(args: list[str], log_file) -> subprocess.Popen:
+    """Start redis-server with SIGINT blocked: Ctrl-C signals the terminal's whole process group,
+    and the server must outlive that moment so its owner can finish with it (a last write, a run's
+    status) before stopping it with SHUTDOWN. SIGTERM still stops it cleanly."""
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # a child inherits the mask
+    try:
+        return subprocess.Popen(args, stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+
+
 def _stop(proc: subprocess.Popen, url: str, *, persistent: bool) -> None:
     if proc.poll() is None:
         # SHUTDOWN lets Redis flush the AOF when persistent; NOSAVE skips any snapshot otherwise.
@@ -124,9 +136,7 @@ def local_redis_server(
             conf = scratch_dir / "redis.conf"
             conf.write_text(_config(chosen, work_dir.resolve(), persistent=persistent))
             with open(log, "wb") as log_file:
-                proc = subprocess.Popen(
-                    [binary, str(conf)], stdout=log_file, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-                )
+                proc = _start([binary, str(conf)], log_file)
             try:
                 _wait_ready(proc, url, log, startup_timeout)
                 break

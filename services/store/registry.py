@@ -15,7 +15,7 @@ import redis
 
 from services.store.keys import check_name, key
 
-STATUSES = ("created", "running", "finished", "failed")
+STATUSES = ("created", "running", "finished", "stopped", "failed")  # stopped: by SIGTERM or SIGINT
 
 # KEYS: run hash, runs zset. ARGV: created time, config JSON. Returns 0 if the run exists.
 _CREATE_LUA = """
@@ -62,7 +62,7 @@ class RunRegistry:
             raise ValueError(f"run {run_id!r} already exists")
 
     def set_status(self, run_id: str, status: str) -> None:
-        """Set the status (one of created, running, finished, failed); KeyError for an unknown run."""
+        """Set the status (one of `STATUSES`); KeyError for an unknown run."""
         if status not in STATUSES:
             raise ValueError(f"status must be one of {STATUSES}, got {status!r}")
         run = self._run_key(run_id)
