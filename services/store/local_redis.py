@@ -3,7 +3,9 @@
 `local_redis_server()` starts `redis-server` bound to 127.0.0.1 only, waits until it answers
 PING, yields its URL and always stops it on exit. By default nothing is written to disk
 (RDB snapshots and AOF off); `persistent=True` keeps an append-only file in `data_dir` so
-replay buffers and weights survive a restart of the server.
+replay buffers and weights survive a restart of the server. The server has a memory budget
+(`maxmemory`, 2 GB unless given) with the `noeviction` policy: a write past it is refused with
+an OOM error, and nothing stored is ever evicted (services/store/memory.py).
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import redis
+
+from services.store.memory import DEFAULT_MAXMEMORY, EVICTION_POLICY, parse_bytes
 
 
 class RedisServerError(RuntimeError):
@@ -37,7 +41,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _config(port: int, data_dir: Path, *, persistent: bool) -> str:
+def _config(port: int, data_dir: Path, *, persistent: bool, maxmemory: int) -> str:
     lines = [
         "bind 127.0.0.1",
         "protected-mode yes",
@@ -46,6 +50,8 @@ def _config(port: int, data_dir: Path, *, persistent: bool) -> str:
         f'dir "{data_dir}"',
         "loglevel warning",
         'logfile ""',
+        f"maxmemory {maxmemory}",
+        f"maxmemory-policy {EVICTION_POLICY}",
     ]
     if persistent:
         lines += ["appendonly yes", "appendfsync everysec"]
@@ -108,13 +114,16 @@ def local_redis_server(
     port: int | None = None,
     data_dir: Path | None = None,
     persistent: bool = False,
+    maxmemory: str | int = DEFAULT_MAXMEMORY,
     startup_timeout: float = 10.0,
 ) -> Iterator[str]:
     """Run redis-server on 127.0.0.1 for the duration of the block; yield `redis://127.0.0.1:PORT/0`.
 
     port: None picks a free port (retrying if another process takes it first).
     data_dir: where the AOF lives; required when `persistent`, otherwise a temporary directory.
+    maxmemory: the memory budget ("2gb", "512mb" or bytes), enforced with `noeviction`.
     """
+    budget = parse_bytes(maxmemory)
     binary = shutil.which("redis-server")
     if binary is None:
         raise RedisServerError(
@@ -134,7 +143,7 @@ def local_redis_server(
             chosen = port if port is not None else free_port()
             url = f"redis://127.0.0.1:{chosen}/0"
             conf = scratch_dir / "redis.conf"
-            conf.write_text(_config(chosen, work_dir.resolve(), persistent=persistent))
+            conf.write_text(_config(chosen, work_dir.resolve(), persistent=persistent, maxmemory=budget))
             with open(log, "wb") as log_file:
                 proc = _start([binary, str(conf)], log_file)
             try:
