@@ -24,7 +24,10 @@ x-structrl: &structrl
 services:
   redis:
     image: redis:7
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    # a memory budget with noeviction: past it Redis refuses writes (counted in INFO errorstats)
+    # instead of evicting replay transitions or weight versions; REDIS_MAXMEMORY overrides it
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec",
+              "--maxmemory", "${REDIS_MAXMEMORY:-2gb}", "--maxmemory-policy", "noeviction"]
     volumes:
       - redis-data:/data
     ports:

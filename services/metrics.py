@@ -214,6 +214,19 @@ class AWACMetrics:
     update_seconds: Histogram
     redis_retries: Counter
     stats: dict[str, Gauge]
+    sample_seconds: Histogram
+    replay_bytes: Gauge  # labels: buffer
+    replay_capacity: Gauge  # labels: buffer
+    replay_capacity_bytes: Gauge  # labels: buffer
+    redis_used_bytes: Gauge
+    redis_max_bytes: Gauge
+    redis_oom_refusals: Gauge
+    rate_limited: Gauge  # labels: reason
+    rate_limited_seconds: Counter
+    samples: Gauge
+    samples_per_insert: Gauge
+    max_samples_per_insert: Gauge
+    min_size: Gauge
 
     @classmethod
     def create(cls) -> AWACMetrics:
@@ -235,4 +248,37 @@ class AWACMetrics:
                 "structrl_awac_redis_retries", "Redis operations retried while Redis was unreachable", registry=r
             ),
             stats={k: Gauge(f"structrl_awac_{k}", f"AWAC diagnostic {k}", registry=r) for k in AWAC_GAUGES},
+            sample_seconds=Histogram(
+                "structrl_replay_sample_seconds", "Time of one minibatch draw from the replay", buckets=LATENCY_BUCKETS,
+                registry=r,
+            ),
+            replay_bytes=Gauge("structrl_replay_bytes", "Bytes a replay buffer holds in Redis", ["buffer"], registry=r),
+            replay_capacity=Gauge(
+                "structrl_replay_capacity", "Transitions a replay buffer holds when full", ["buffer"], registry=r
+            ),
+            replay_capacity_bytes=Gauge(
+                "structrl_replay_capacity_bytes", "Bytes a replay buffer will hold when full (at its mean so far)",
+                ["buffer"], registry=r,
+            ),
+            redis_used_bytes=Gauge("structrl_redis_used_memory_bytes", "Redis used_memory", registry=r),
+            redis_max_bytes=Gauge("structrl_redis_maxmemory_bytes", "Redis maxmemory (0: no budget)", registry=r),
+            redis_oom_refusals=Gauge(
+                "structrl_redis_oom_refusals", "Writes Redis refused for its memory budget since it started",
+                registry=r,
+            ),
+            rate_limited=Gauge(
+                "structrl_awac_rate_limited", "1 while the rate limiter holds the learner back, by reason",
+                ["reason"], registry=r,
+            ),
+            rate_limited_seconds=Counter(
+                "structrl_awac_rate_limited_seconds", "Time the learner waited for the rate limiter", registry=r
+            ),
+            samples=Gauge("structrl_awac_samples", "Replay rows drawn by the learner", registry=r),
+            samples_per_insert=Gauge(
+                "structrl_awac_samples_per_insert", "Rows drawn per online transition inserted", registry=r
+            ),
+            max_samples_per_insert=Gauge(
+                "structrl_awac_max_samples_per_insert", "The rate limiter's bound on samples per insert", registry=r
+            ),
+            min_size=Gauge("structrl_awac_rate_limit_min_size", "Transitions stored before the first draw", registry=r),
         )  # fmt: skip

@@ -44,7 +44,7 @@ from services.inference.schema import (
 )
 from services.inference.websocket import OpenpiEndpoint
 from services.metrics import InferenceMetrics
-from services.store import WeightStore
+from services.store import ReplayMemoryError, WeightStore
 from structrl.api import ActResult, ErrorBody
 from structrl.wire import jsonable, packb
 
@@ -274,6 +274,9 @@ def create_app(
         try:
             await run_in_threadpool(_check_versions, fields["policy_version"])
             result = await run_in_threadpool(sink.write, fields, ids, demo)
+        except ReplayMemoryError as e:  # Redis answered: full, not unreachable; a retry waits for room
+            metrics.transitions_rejected.labels("memory_budget").inc(len(fields["action"]))
+            return JSONResponse(ErrorBody(f"replay store full: {e}").to_payload(), status_code=507)
         except (redis.RedisError, OSError) as e:
             health.redis_failed(e)
             metrics.redis_up.set(0)

@@ -5,7 +5,8 @@ idempotent per client-supplied transition id.
 Each buffer write is one atomic Redis script call (see `services.store.replay`), after every
 check has passed. The demo write goes first: if Redis fails between the two calls the request
 fails (503), and the client's retry with the same ids completes what is missing while the ids
-keep anything already written from being written twice.
+keep anything already written from being written twice. A write past Redis's memory budget
+raises `ReplayMemoryError` (a 507) and writes nothing of that call.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from services.store import ReplayBuffer
+from services.store import MixedSampler, ReplayBuffer
 
 
 @dataclass(frozen=True)
@@ -36,6 +37,7 @@ class TransitionSink:
     def __init__(self, online: ReplayBuffer, demo: ReplayBuffer) -> None:
         self.online = online
         self.demo = demo
+        self._pair = MixedSampler(online, demo)  # reads both counters in one round trip
 
     def write(
         self, fields: dict[str, np.ndarray], ids: list[str] | None, demo: np.ndarray | None = None
@@ -57,4 +59,6 @@ class TransitionSink:
             flags = self.online.add_many_idempotent(ids, fields)
             accepted = sum(flags)
             duplicates = len(flags) - accepted
-        return IngestResult(accepted, duplicates, demo_new, self.online.size(), self.demo.size())
+        online, demo_inserts = self._pair.inserts()
+        return IngestResult(accepted, duplicates, demo_new, min(online, self.online.capacity),
+                            min(demo_inserts, self.demo.capacity))  # fmt: skip

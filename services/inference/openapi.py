@@ -211,6 +211,7 @@ def transitions_operation(spec: PolicySpec, limits: Limits) -> dict:
             "409": _error("a policy_version this server never served and the weight store does not hold"),
             "500": SERVER_ERROR,
             "503": _error("the replay store is unreachable: retry (with the same transition ids)"),
+            "507": _error("the write would take Redis past its memory budget (maxmemory): nothing was written"),
         },
     }
 

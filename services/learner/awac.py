@@ -7,7 +7,9 @@ from the stored x1, so a transition collected by any older policy, or by a human
 under the current action-space distribution. Updates run at a fixed update-to-data ratio
 (critic updates per online transition ingested), the critic warms up before the actor moves,
 and every `publish_every` actor updates the weights go to the run's weight store, where the
-server picks them up between batches.
+server picks them up between batches. The update-to-data ratio is a rate limiter in Reverb's
+sense (`services.store.rate_limit`): at most utd x batch_size rows drawn per online transition
+inserted, nothing before `min_transitions` are stored; its state is in the metrics.
 
 A learner killed at any point and started again resumes from its newest checkpoint (agent,
 critic, targets, optimisers, counters), publishes its weights and continues the versions after
@@ -30,6 +32,8 @@ import redis
 from services.learner.scaffold import LearnerScaffold
 from services.metrics import AWAC_GAUGES, AWACMetrics
 from services.store import MixedSampler, ReplayBuffer
+from services.store.memory import redis_memory
+from services.store.rate_limit import RateLimit, RateLimiter, RateState
 from structrl.agent import ExplorationSpec
 from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 
@@ -44,12 +48,13 @@ class AWACLearnerConfig:
     awac: AWACUpdateConfig = field(default_factory=AWACUpdateConfig)
     batch_size: int = 256
     demo_fraction: float = 0.5
-    utd: float = 1.0  # critic updates per online transition ingested
+    utd: float = 1.0  # critic updates per online transition ingested (the rate limiter's bound)
     critic_warmup: int = 200  # critic updates before the first actor update
     publish_every: int = 25  # actor updates between published versions
     checkpoint_every: int = 500  # critic updates between checkpoints
     keep_versions: int | None = 20  # versions kept in the weight store; None: every one
     min_transitions: int = 32  # transitions (online + demo) before the first update
+    memory_every_s: float = 5.0  # how often the replay and Redis memory gauges are read
     device: str = "auto"
     seed: int = 0
     metrics_port: int | None = 0  # 0: a free port; None: no metrics endpoint
@@ -76,6 +81,9 @@ class AWACService:
         self.online = ReplayBuffer(client, f"{replay}-online", capacity=capacity)
         self.demo = ReplayBuffer(client, f"{replay}-demo", capacity=capacity)
         self.sampler = MixedSampler(self.online, self.demo, cfg.demo_fraction)
+        self.limiter = RateLimiter(RateLimit(cfg.min_transitions, cfg.utd * cfg.batch_size), batch=cfg.batch_size)
+        self._inserts: tuple[int, int] | None = None  # (online, demo) counters as last read
+        self._memory_read_at = -float("inf")
         agent = t1_agent(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.exploration)
         self.learner = AWACLearner(agent, cfg.awac, device=self.scaffold.device, seed=cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -101,24 +109,34 @@ class AWACService:
 
     def replay_sizes(self) -> dict[str, int]:
         """Transitions stored now in the online and demo buffers."""
-        return {"online": self.redis(self.online.size), "demo": self.redis(self.demo.size)}
+        online, demo = self.redis(self.sampler.inserts)
+        return {"online": min(online, self.online.capacity), "demo": min(demo, self.demo.capacity)}
+
+    def rate_state(self, inserts: tuple[int, int] | None = None) -> RateState:
+        """The rate limiter's state for the (online, demo) counters `inserts`, read now when None."""
+        online, demo = self.redis(self.sampler.inserts) if inserts is None else inserts
+        self._inserts = (online, demo)
+        stored = min(online, self.online.capacity) + min(demo, self.demo.capacity)
+        samples = self.learner.critic_updates * self.cfg.batch_size
+        return self.limiter.state(stored=stored, inserts=online, samples=samples)
 
     def due_updates(self) -> int:
-        """Critic updates the update-to-data ratio allows now, beyond those already done."""
-        if sum(self.replay_sizes().values()) < self.cfg.min_transitions:
-            return 0
-        budget = int(self.cfg.utd * max(self.redis(self.online.inserts), self.cfg.min_transitions))
-        return max(0, budget - self.learner.critic_updates)
+        """Critic updates the rate limiter (the update-to-data ratio) allows now, beyond those already done."""
+        return self.rate_state().due
 
     def _sample(self) -> dict[str, np.ndarray]:
         """A minibatch; a draw retried after an outage repeats the same rows."""
         start = self.rng.bit_generator.state
 
-        def draw() -> dict[str, np.ndarray]:
+        def draw():
             self.rng.bit_generator.state = start
-            return self.sampler.sample(self.cfg.batch_size, self.rng)
+            return self.sampler.draw(self.cfg.batch_size, self.rng)
 
-        return self.redis(draw)
+        t0 = time.perf_counter()
+        got = self.redis(draw)
+        self.metrics.sample_seconds.observe(time.perf_counter() - t0)
+        self._inserts = got.inserts
+        return got.batch
 
     def step(self) -> dict[str, float]:
         """One critic (+ actor after warm-up) update; publishes and checkpoints on schedule."""
@@ -141,12 +159,32 @@ class AWACService:
         self.record()
         return self.last
 
-    def record(self) -> None:
-        """The version and replay gauges, as they are now."""
-        self.metrics.policy_version.set(self.version)
-        for name, buf in (("online", self.online), ("demo", self.demo)):
-            self.metrics.replay_size.labels(name).set(self.redis(buf.size))
-            self.metrics.replay_inserts.labels(name).set(self.redis(buf.inserts))
+    def record(self, state: RateState | None = None) -> None:
+        """The version, replay and rate-limiter gauges, as last read (the counters of the last draw
+        or limiter check); the memory gauges every `memory_every_s`."""
+        m = self.metrics
+        m.policy_version.set(self.version)
+        state = state or self.rate_state(self._inserts)
+        for name, buf, inserts in (("online", self.online, state.inserts), ("demo", self.demo, self._inserts[1])):
+            m.replay_size.labels(name).set(min(inserts, buf.capacity))
+            m.replay_inserts.labels(name).set(inserts)
+            m.replay_capacity.labels(name).set(buf.capacity)
+        for reason in ("min_size", "ratio"):
+            m.rate_limited.labels(reason).set(float(state.reason == reason))
+        m.samples.set(state.samples)
+        m.samples_per_insert.set(state.samples_per_insert)
+        m.max_samples_per_insert.set(self.limiter.limit.samples_per_insert)
+        m.min_size.set(self.limiter.limit.min_size)
+        if time.monotonic() - self._memory_read_at >= self.cfg.memory_every_s:
+            self._memory_read_at = time.monotonic()
+            for name, buf in (("online", self.online), ("demo", self.demo)):
+                mem = self.redis(buf.memory)
+                m.replay_bytes.labels(name).set(mem.bytes_used)
+                m.replay_capacity_bytes.labels(name).set(mem.bytes_at_capacity)
+            server = self.redis(lambda: redis_memory(self.scaffold.client))
+            m.redis_used_bytes.set(server.used_bytes)
+            m.redis_max_bytes.set(server.max_bytes)
+            m.redis_oom_refusals.set(server.oom_refusals)
 
     def save(self) -> str:
         learner = self.learner
@@ -166,9 +204,15 @@ class AWACService:
         returns the updates made. Logs a line every `log_every` updates."""
         done = 0
         while (max_updates is None or done < max_updates) and not should_stop():
-            if self.due_updates() == 0:
-                self.record()
+            # the counters of the last draw first: they only grow, so a budget they allow is allowed
+            state = self.rate_state(self._inserts)
+            if state.blocked:
+                state = self.rate_state()
+            if state.blocked:
+                t0 = time.monotonic()
+                self.record(state)
                 time.sleep(idle_s)
+                self.metrics.rate_limited_seconds.inc(time.monotonic() - t0)
                 continue
             stats = self.step()
             done += 1

@@ -5,9 +5,10 @@ constructor; nothing here holds a module-level connection. Nothing stored is pic
 arrays travel as msgpack with raw buffers, weights as safetensors bytes.
 """
 
+from services.store.images import ImageCodec
 from services.store.local_redis import RedisServerError, connect, local_redis_server
 from services.store.registry import STATUSES, RunRegistry
-from services.store.replay import MixedSampler, ReplayBuffer
+from services.store.replay import Draw, MixedSampler, ReplayBuffer, ReplayMemory, ReplayMemoryError
 from services.store.rollouts import RolloutBatch, RolloutQueue
 from services.store.serialize import (
     SerializationError,
@@ -21,9 +22,13 @@ from services.store.weights import WeightInfo, WeightStore, WeightStoreError
 
 __all__ = [
     "STATUSES",
+    "Draw",
+    "ImageCodec",
     "MixedSampler",
     "RedisServerError",
     "ReplayBuffer",
+    "ReplayMemory",
+    "ReplayMemoryError",
     "RolloutBatch",
     "RolloutQueue",
     "RunRegistry",

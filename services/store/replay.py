@@ -80,14 +80,37 @@ for a = 1, k, L do
   local got = redis.call('HMGET', KEYS[3], unpack(ARGV, id0 + a, id0 + b))
   for j = 1, #got do exist[a + j - 1] = got[j] end
 end
-local flags, new, seen = {}, {}, {}
+-- the ids of the slots this call may overwrite, as they are before it
+local before = {}
+if redis.call('HLEN', KEYS[4]) > 0 then
+  local span = math.min(m, cap)
+  for a = 0, span - 1, L do
+    local ask = {}
+    for s = a, math.min(span - 1, a + L - 1) do ask[#ask + 1] = (n0 + s) % cap end
+    local got = redis.call('HMGET', KEYS[4], unpack(ask))
+    for j = 1, #ask do before[ask[j]] = got[j] end
+  end
+end
+-- record by record, as if one at a time: an id is known while its transition is stored, and a
+-- slot overwritten earlier in this call forgets its id before a later record asks for it
+local flags, new, seen, forgotten, holder = {}, {}, {}, {}, {}
+local n = n0
 for i = 1, m do
   local tid = nil
   if k > 0 then tid = ARGV[id0 + i] end
-  if tid and (exist[i] or seen[tid]) then
+  local known = false
+  if tid then
+    if seen[tid] ~= nil then known = holder[seen[tid]] == tid
+    else known = exist[i] and not forgotten[tid] end
+  end
+  if known then
     flags[i] = '0'
   else
-    if tid then seen[tid] = true end
+    local s = n % cap
+    if holder[s] == nil and before[s] then forgotten[before[s]] = true end
+    holder[s] = tid or false
+    if tid then seen[tid] = s end
+    n = n + 1
     new[#new + 1] = i
     flags[i] = '1'
   end
@@ -124,19 +147,14 @@ end
 if not schema then redis.call('SET', KEYS[2], ARGV[2]) end
 if not stored_cap then redis.call('SET', KEYS[5], cap) end
 -- forget the ids of the slots overwritten now, which keeps the id index within the capacity
-local slots = {}
-for j = first, count do slots[#slots + 1] = slot_of(j) end
-if redis.call('HLEN', KEYS[4]) > 0 then
-  for a = 1, #slots, L do
-    local b = math.min(#slots, a + L - 1)
-    local old = redis.call('HMGET', KEYS[4], unpack(slots, a, b))
-    local dead = {}
-    for j = 1, #old do if old[j] then dead[#dead + 1] = old[j] end end
-    if #dead > 0 then redis.call('HDEL', KEYS[3], unpack(dead)) end
-    if k == 0 then redis.call('HDEL', KEYS[4], unpack(slots, a, b)) end
-  end
-end
-if k > 0 then
+local dead = {}
+for tid, _ in pairs(forgotten) do dead[#dead + 1] = tid end
+for a = 1, #dead, L do redis.call('HDEL', KEYS[3], unpack(dead, a, math.min(#dead, a + L - 1))) end
+if k == 0 then
+  local slots = {}
+  for j = first, count do if before[slot_of(j)] then slots[#slots + 1] = slot_of(j) end end
+  for a = 1, #slots, L do redis.call('HDEL', KEYS[4], unpack(slots, a, math.min(#slots, a + L - 1))) end
+else
   local by_id, by_slot = {}, {}
   local function flush_ids()
     if #by_id > 0 then
@@ -517,6 +535,17 @@ class ReplayBuffer:
         """`n` transitions drawn uniformly with replacement from the stored slots, stacked [n, ...]."""
         return _draw([self], [n], rng, name=f"replay buffer {self.name!r} is")[0]
 
+    def rows(self, slots: np.ndarray | list[int]) -> dict[str, np.ndarray]:
+        """The transitions at `slots`, stacked [len(slots), ...]. Slot k % capacity holds the k-th
+        transition added while it is stored, so `rows(range(size()))` is the whole ring."""
+        slots = np.asarray(slots, np.int64).reshape(-1)
+        inserts, layouts, sizes = _read_state([self])
+        if len(slots) == 0 or layouts[0] is None:
+            raise ValueError(f"replay buffer {self.name!r}: no rows to read (empty, or no slots asked)")
+        if slots.min() < 0 or slots.max() >= sizes[0]:
+            raise ValueError(f"replay buffer {self.name!r}: slots must lie in [0, {sizes[0]}), got {slots.tolist()}")
+        return _gather([self], [0], inserts, [slots], layouts[0])
+
     def memory(self) -> ReplayMemory:
         """Transitions and bytes held now (two round trips; for gauges, not for every step)."""
         inserts, text, value_bytes = self._client.mget(self._keys[0], self._keys[1], self._keys[5])
@@ -560,11 +589,7 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     total = sum(wanted)
     if total < 1:
         raise ValueError(f"n must be >= 1, got {total}")
-    client = buffers[0]._client  # noqa: SLF001
-    raw = client.mget([k for b in buffers for k in (b._keys[0], b._keys[1])])  # noqa: SLF001
-    inserts = [int(raw[2 * i] or 0) for i in range(len(buffers))]
-    layouts = [b._observe(raw[2 * i + 1]) for i, b in enumerate(buffers)]  # noqa: SLF001
-    sizes = [min(i, b.capacity) if lay is not None else 0 for i, b, lay in zip(inserts, buffers, layouts, strict=True)]
+    inserts, layouts, sizes = _read_state(buffers)
     if not any(sizes):
         raise ValueError(f"{name} empty")
     rows = list(wanted)
@@ -575,7 +600,7 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     used = [i for i, k in enumerate(rows) if k]
     layout = layouts[used[0]]
     for i in used[1:]:
-        if layouts[i].text != layout.text:
+        if (layouts[i].fields, layouts[i].codecs) != (layout.fields, layout.codecs):  # capacities may differ
             pair = f"{buffers[used[0]].name!r} vs {buffers[i].name!r}"
             raise ValueError(f"online and demo buffers hold different fields ({pair}): "
                              f"{_describe_mismatch(layouts[i].fields, layout.fields)}")  # fmt: skip
@@ -584,11 +609,23 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     for i, k in enumerate(rows):
         slots.append(np.minimum((u[start : start + k] * sizes[i]).astype(np.int64), sizes[i] - 1))
         start += k
+    return _gather(buffers, used, inserts, slots, layout), tuple(rows), tuple(inserts)
+
+
+def _read_state(buffers: list[ReplayBuffer]) -> tuple[list[int], list[_Layout | None], list[int]]:
+    """(inserts, stored layouts, sizes) of the buffers, in one MGET."""
+    raw = buffers[0]._client.mget([k for b in buffers for k in (b._keys[0], b._keys[1])])  # noqa: SLF001
+    inserts = [int(raw[2 * i] or 0) for i in range(len(buffers))]
+    layouts = [b._observe(raw[2 * i + 1]) for i, b in enumerate(buffers)]  # noqa: SLF001
+    sizes = [min(i, b.capacity) if lay is not None else 0 for i, b, lay in zip(inserts, buffers, layouts, strict=True)]
+    return inserts, layouts, sizes
+
+
+def _gather(buffers: list[ReplayBuffer], used: list[int], inserts: list[int], slots: list, layout: _Layout) -> dict:
+    """The rows at `slots[i]` of each used buffer i, in that order, as one batch."""
     if layout.images is None:
-        batch = layout.record.columns(np.concatenate(_mirror_rows(buffers, used, inserts, slots)))
-    else:
-        batch = _value_rows(buffers, used, slots, layout)
-    return batch, tuple(rows), tuple(inserts)
+        return layout.record.columns(np.concatenate(_mirror_rows(buffers, used, inserts, slots)))
+    return _value_rows(buffers, used, slots, layout)
 
 
 def _mirror_rows(buffers: list[ReplayBuffer], used: list[int], inserts: list[int], slots: list[np.ndarray]) -> list:
