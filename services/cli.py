@@ -142,7 +142,7 @@ class EvalConfig:
     checkpoint: str
     episodes: int = 50
     seed: int = 100_000  # evaluation seeds are seed, seed+1, ... (disjoint from demo seeds)
-    videos: int = 0
+    videos: int = 0  # record the first N episodes: an MP4 each at the control frequency, and a grid of them
     out: str | None = None  # JSON report path; default: <checkpoint>/eval.json
     max_episode_steps: int | None = None
     denoise_steps: int | None = None  # override the checkpoint's T (the ODE is valid at any T)
@@ -199,6 +199,8 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
     )
     for v in report.videos:
         print(f"video: {v}")
+    if report.grid_video:
+        print(f"grid video: {report.grid_video}")
     return result
 
 
