@@ -4,6 +4,11 @@
 # against the Ray head with REDIS_URL pointing at the redis service. With an NVIDIA GPU, add
 # the GPU reservations: `docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up`.
 # CI validates this file with `docker-compose config` (tests/test_deploy.py).
+#
+# Secrets: `bash scripts/compose_secrets.sh` writes them once into .env (read by compose from
+# this directory) and deploy/secrets/api_token; until then every command here stops with a
+# message naming that script. They reach the containers as environment and a compose secret,
+# never through the image or git (.gitignore, .dockerignore).
 
 x-structrl: &structrl
   build:
@@ -16,10 +21,9 @@ x-structrl: &structrl
     - ./data:/app/data
   environment: &ray-env
     REDIS_URL: redis://redis:6379/0
-    # Ray clusters require token authentication (Ray >= 2.61): every node and the driver share
-    # one secret, e.g. `export RAY_AUTH_TOKEN=$(openssl rand -hex 32)` before `docker compose up`
+    # Ray clusters require token authentication (Ray >= 2.61): every node and the driver share one secret
     RAY_AUTH_MODE: token
-    RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN to a random secret (openssl rand -hex 32)}
+    RAY_AUTH_TOKEN: "${RAY_AUTH_TOKEN:?RAY_AUTH_TOKEN is not set - run `bash scripts/compose_secrets.sh` first (writes .env)}"
 
 services:
   redis:
@@ -70,12 +74,13 @@ services:
   inference:
     # POST /act and /transitions for robots and external simulators; follows the training run's
     # weight store (swapping versions between batches) and writes transitions to its replay
-    # buffers. Set STRUCTRL_API_TOKEN in the environment to require a bearer token.
+    # buffers. Every endpoint but the probes (/metrics included) needs STRUCTRL_API_TOKEN as a
+    # bearer token.
     <<: *structrl
     command: ["structrl", "serve", "--run", "structrl-PushCube-v1-s0", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       REDIS_URL: redis://redis:6379/0
-      STRUCTRL_API_TOKEN: ${STRUCTRL_API_TOKEN:-}
+      STRUCTRL_API_TOKEN: "${STRUCTRL_API_TOKEN:?STRUCTRL_API_TOKEN is not set - run `bash scripts/compose_secrets.sh` first (writes .env)}"
     ports:
       - "127.0.0.1:8000:8000"
     depends_on:
@@ -93,6 +98,8 @@ services:
       - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ./runs:/runs:ro
       - prometheus-data:/prometheus
+    # the inference server's token, for its /metrics (deploy/prometheus.yml: credentials_file)
+    secrets: [structrl_api_token]
     ports:
       - "127.0.0.1:9090:9090"
     depends_on: [inference]
@@ -111,3 +118,7 @@ services:
 volumes:
   redis-data:
   prometheus-data:
+
+secrets:
+  structrl_api_token:
+    file: "${STRUCTRL_API_TOKEN_FILE:?STRUCTRL_API_TOKEN_FILE is not set - run `bash scripts/compose_secrets.sh` first (writes .env)}"

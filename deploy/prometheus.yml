@@ -5,8 +5,8 @@
 #   Prometheus globs only a path's last segment, so the compose run's directory is named).
 #   Those targets are host:port pairs as each actor sees them: reachable when Prometheus runs
 #   on the same host as the actors (`structrl stack up`), not across containers.
-# When the server requires a bearer token (STRUCTRL_API_TOKEN), put the token in a file and
-# uncomment `authorization` below: /metrics is guarded like every non-probe endpoint.
+# The server guards /metrics like every non-probe endpoint: Prometheus sends its token
+# (STRUCTRL_API_TOKEN) from the compose secret that scripts/compose_secrets.sh writes.
 global:
   scrape_interval: 5s
   evaluation_interval: 15s
@@ -16,9 +16,9 @@ scrape_configs:
     metrics_path: /metrics
     static_configs:
       - targets: ["inference:8000"]
-    # authorization:
-    #   type: Bearer
-    #   credentials_file: /etc/prometheus/structrl-token
+    authorization:
+      type: Bearer
+      credentials_file: /run/secrets/structrl_api_token
 
   - job_name: structrl-train
     file_sd_configs:

@@ -12,27 +12,88 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _compose(*files: str, token: str | None = "t0ken") -> subprocess.CompletedProcess:
+def _compose(project: Path, *files: str) -> subprocess.CompletedProcess:
+    """`docker-compose config` on a copy of the deploy files in `project`, with no token from this
+    process's environment: only what `project/.env` holds."""
     binary = shutil.which("docker-compose")
     assert binary, "docker-compose is missing: scripts/setup.sh installs Debian's package"
-    args = [binary, *(x for f in files for x in ("-f", str(ROOT / f))), "config"]
-    env = {k: v for k, v in os.environ.items() if k != "RAY_AUTH_TOKEN"}
-    if token is not None:
-        env["RAY_AUTH_TOKEN"] = token
-    return subprocess.run(args, capture_output=True, text=True, timeout=120, cwd=ROOT, env=env)
+    args = [binary, *(x for f in files for x in ("-f", str(project / f))), "config"]
+    env = {k: v for k, v in os.environ.items() if k not in COMPOSE_SECRETS}
+    return subprocess.run(args, capture_output=True, text=True, timeout=120, cwd=project, env=env)
 
 
-def test_docker_compose_files_validate_and_name_the_stack_services():
-    out = _compose("docker-compose.yml")
+COMPOSE_SECRETS = ("RAY_AUTH_TOKEN", "STRUCTRL_API_TOKEN", "STRUCTRL_API_TOKEN_FILE")
+
+
+def _fresh_clone(tmp_path: Path) -> Path:
+    """The files `docker compose up` reads, as a fresh clone has them (no .env, no token file)."""
+    project = tmp_path / "clone"
+    (project / "deploy").mkdir(parents=True)
+    shutil.copy(ROOT / "docker-compose.yml", project)
+    for name in ("docker-compose.gpu.yml", "prometheus.yml"):
+        shutil.copy(ROOT / "deploy" / name, project / "deploy")
+    return project
+
+
+def _secrets_command(project: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", str(ROOT / "scripts/compose_secrets.sh"), str(project)], capture_output=True,
+                          text=True, timeout=60, check=True)  # fmt: skip
+
+
+def _dotenv(path: Path) -> dict[str, str]:
+    return dict(line.split("=", 1) for line in path.read_text().splitlines() if line and not line.startswith("#"))
+
+
+def test_compose_config_fails_before_the_secrets_command_and_passes_after(tmp_path):
+    """From a fresh clone, compose stops with a message naming the secrets command; after it, the
+    config validates with fresh tokens: one Ray token on every node and the driver, the API token in
+    the server and, through the secret file, in Prometheus's scrape of /metrics. A second run keeps
+    them; the files are ignored by git and left out of the image's build context."""
+    project = _fresh_clone(tmp_path)
+    missing = _compose(project, "docker-compose.yml")
+    assert missing.returncode != 0 and "RAY_AUTH_TOKEN" in missing.stderr
+    assert "bash scripts/compose_secrets.sh" in missing.stderr
+
+    _secrets_command(project)
+    env = _dotenv(project / ".env")
+    token_file = project / "deploy/secrets/api_token"
+    assert set(COMPOSE_SECRETS) <= set(env) and token_file.read_text() == env["STRUCTRL_API_TOKEN"]
+    assert len(env["RAY_AUTH_TOKEN"]) == 64 and env["RAY_AUTH_TOKEN"] != env["STRUCTRL_API_TOKEN"]
+    assert (project / ".env").stat().st_mode & 0o077 == 0  # the owner's only
+
+    out = _compose(project, "docker-compose.yml")
+    assert out.returncode == 0, out.stderr
+    cfg = yaml.safe_load(out.stdout)
+    services = cfg["services"]
+    for name in ("ray-head", "ray-worker", "learner"):
+        assert services[name]["environment"]["RAY_AUTH_TOKEN"] == env["RAY_AUTH_TOKEN"], name
+    assert services["inference"]["environment"]["STRUCTRL_API_TOKEN"] == env["STRUCTRL_API_TOKEN"]
+    (secret,) = services["prometheus"]["secrets"]
+    assert Path(cfg["secrets"][secret["source"]]["file"]) == token_file
+    prom = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
+    (inference,) = (j for j in prom["scrape_configs"] if j["job_name"] == "structrl-inference")
+    assert inference["authorization"]["credentials_file"] == f"/run/secrets/{secret['source']}"
+
+    before = {p: p.read_bytes() for p in (project / ".env", token_file)}
+    _secrets_command(project)
+    assert {p: p.read_bytes() for p in before} == before  # never overwritten
+
+    ignored = subprocess.run(["git", "check-ignore", ".env", "deploy/secrets/api_token"], cwd=ROOT,
+                             capture_output=True, text=True)  # fmt: skip
+    assert ignored.stdout.split() == [".env", "deploy/secrets/api_token"]
+    dockerignore = (ROOT / ".dockerignore").read_text().splitlines()
+    assert ".env" in dockerignore and "deploy/secrets/" in dockerignore
+
+
+def test_docker_compose_files_validate_and_name_the_stack_services(tmp_path):
+    project = _fresh_clone(tmp_path)
+    _secrets_command(project)
+    out = _compose(project, "docker-compose.yml")
     assert out.returncode == 0, out.stderr
     services = yaml.safe_load(out.stdout)["services"]
     assert {"redis", "ray-head", "ray-worker", "learner", "inference", "prometheus"} <= set(services)
     assert "serve" in services["inference"]["command"]
-    for name in ("ray-head", "ray-worker", "learner"):  # one Ray token for every node and the driver
-        assert services[name]["environment"]["RAY_AUTH_TOKEN"] == "t0ken", name
-    missing = _compose("docker-compose.yml", token=None)
-    assert missing.returncode != 0 and "RAY_AUTH_TOKEN" in missing.stderr
-    gpu = _compose("docker-compose.yml", "deploy/docker-compose.gpu.yml")
+    gpu = _compose(project, "docker-compose.yml", "deploy/docker-compose.gpu.yml")
     assert gpu.returncode == 0, gpu.stderr
     devices = yaml.safe_load(gpu.stdout)["services"]["inference"]["deploy"]["resources"]["reservations"]["devices"]
     assert devices[0]["capabilities"] == ["gpu"]
@@ -81,6 +142,8 @@ def test_prometheus_scrapes_the_inference_server_and_the_training_run(tmp_path):
     # the deploy file with its addresses made local and its intervals shortened
     cfg["global"] = {**cfg["global"], "scrape_interval": "1s", "evaluation_interval": "1s"}
     jobs["structrl-inference"]["static_configs"][0]["targets"] = [f"127.0.0.1:{ports['inference']}"]
+    (tmp_path / "api_token").write_text("t0ken")  # what compose mounts as the secret
+    jobs["structrl-inference"]["authorization"]["credentials_file"] = str(tmp_path / "api_token")
     jobs["structrl-train"]["file_sd_configs"][0]["files"] = [str(run_dir / "prometheus_targets.json")]
     (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     with socket.socket() as sock:
