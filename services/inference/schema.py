@@ -89,7 +89,9 @@ def as_map(value: object, field: str) -> dict:
 
 
 _KINDS = {"float": "fc", "int": "iu", "bool": "b", "uint8": "u"}
-_LEAF_TYPES = {"float": (int, float), "int": (int,), "bool": (bool,), "uint8": (int,)}
+# what a JSON / msgpack list may hold for each kind; integer kinds take integral floats (1.0), as
+# JSON Schema's "integer" does
+_LEAF_TYPES = {"float": (int, float), "int": (int, float), "bool": (bool,), "uint8": (int, float)}
 
 
 def _leaf_types(value: list) -> set[type]:
@@ -98,6 +100,22 @@ def _leaf_types(value: list) -> set[type]:
     if value and isinstance(value[0], list):
         return set().union(*(_leaf_types(v) for v in value))
     return set(map(type, value))
+
+
+def _as_ints(value: list) -> list:
+    """A nested list with its integral floats as ints (exactly: a float64 array would round
+    integers past 2**53); ValueError for any other float."""
+    out = []
+    for v in value:
+        if isinstance(v, list):
+            out.append(_as_ints(v))
+        elif isinstance(v, float):
+            if not v.is_integer():  # also False for NaN and Inf
+                raise ValueError(v)
+            out.append(int(v))
+        else:
+            out.append(v)
+    return out
 
 
 def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -> np.ndarray:
@@ -118,10 +136,16 @@ def array(value: object, field: str, kind: str, shape: tuple[int | None, ...]) -
         except ValueError:
             raise invalid(field, "ragged or malformed nested list") from None
         if isinstance(value, list) and arr.dtype.kind in "biufO":
-            wrong = _leaf_types(value) - set(_LEAF_TYPES[kind])
+            leaves = _leaf_types(value)
+            wrong = leaves - set(_LEAF_TYPES[kind])
             if wrong:
                 got = "booleans" if bool in wrong else ", ".join(sorted(t.__name__ for t in wrong))
                 raise invalid(field, f"expected {kind} values, got {got}")
+            if float in leaves and kind in ("int", "uint8"):
+                try:
+                    arr = np.array(_as_ints(value))  # int64, or objects past it (refused below)
+                except ValueError:
+                    raise invalid(field, f"expected {kind} values, got non-integral numbers") from None
             if arr.dtype.kind == "O" and kind == "float":  # integers past int64: as floats
                 try:
                     arr = np.array(value, dtype=np.float64)
@@ -155,6 +179,8 @@ def scalar_bool(value: object, field: str) -> bool:
 
 
 def scalar_int(value: object, field: str, *, lo: int, hi: int) -> int:
+    if isinstance(value, float) and value.is_integer():  # JSON Schema's integers include 1.0
+        value = int(value)
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise invalid(field, f"expected an integer, got {type(value).__name__}")
     if not lo <= int(value) <= hi:

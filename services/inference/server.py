@@ -38,7 +38,8 @@ TOKEN_ENV = "STRUCTRL_API_TOKEN"
 
 @dataclass(frozen=True)
 class ServeConfig:
-    """Serve a flow policy over HTTP: POST /act, POST /transitions, GET /v1/policy, /metrics."""
+    """Serve a flow policy over HTTP (POST /act, POST /transitions, GET /v1/policy, /metrics) and openpi's
+    websocket protocol at / on the same port."""
 
     checkpoint: str | None = None  # an SFT or agent checkpoint directory
     run: str | None = None  # follow this training run's weights (its run id)
@@ -153,5 +154,8 @@ def serve(cfg: ServeConfig) -> None:
             log.info("started a local redis-server at %s (data in %s)", url, data)
         app = build_app(cfg, redis_url=url, api_token=token)
         log.info("serving on http://%s:%d (auth %s)", cfg.host, cfg.port, "on" if token else "off")
-        uvicorn.run(app, host=cfg.host, port=cfg.port, log_level=cfg.log_level, access_log=False)
+        # A websocket frame over max_body_bytes gets a text error and the connection stays open;
+        # only one past twice that is cut off by the websocket layer (close 1009).
+        uvicorn.run(app, host=cfg.host, port=cfg.port, log_level=cfg.log_level, access_log=False,
+                    ws_max_size=2 * cfg.max_body_bytes)  # fmt: skip
         stop.check()
