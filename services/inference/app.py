@@ -61,7 +61,7 @@ class AppConfig:
     max_wait_ms: float = 0.0  # extra wait for a batch to fill (0: only what queued meanwhile)
     max_body_bytes: int = 16 << 20
     max_transitions: int = 4096  # per /transitions request
-    api_token: str | None = None  # bearer token required on every non-probe endpoint
+    api_token: str | None = None  # required on every non-probe endpoint (Bearer; the websocket also takes Api-Key)
 
     def __post_init__(self) -> None:
         if self.max_batch_rows < 1 or self.max_wait_ms < 0 or self.max_body_bytes < 1 or self.max_transitions < 1:

@@ -4,9 +4,10 @@ Serves a checkpoint (`--checkpoint PATH`) or follows a training run's weight sto
 (`--run RUN_ID`, swapping each new version in between batches); with both, it starts from the
 checkpoint and follows the run. Transitions go to the replay buffers `<replay>-online` and
 `<replay>-demo` in Redis ($REDIS_URL or --redis-url; without either, a local redis-server
-with an append-only file under runs/serve/redis). A bearer token is required on every endpoint
+with an append-only file under runs/serve/redis). The same port serves openpi's websocket
+protocol at / (`services.inference.websocket`). A bearer token is required on every endpoint
 but /healthz and /readyz when STRUCTRL_API_TOKEN is set (an environment variable, so the token
-never shows in a process listing).
+never shows in a process listing); the websocket handshake takes it as `Api-Key` or `Bearer`.
 """
 
 from __future__ import annotations
