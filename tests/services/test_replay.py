@@ -30,7 +30,7 @@ from services.store import (
 from services.store.images import image_camera
 from services.store.local_redis import free_port
 from services.store.memory import parse_bytes, redis_memory
-from services.store.replay import BLOCK_BYTES
+from services.store.replay_layout import BLOCK_BYTES
 from services.store.retry import Backoff, RedisRetry
 from services.store.serialize import RecordLayout
 from structrl.wire import DTYPES
