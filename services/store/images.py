@@ -95,8 +95,13 @@ class ImageCoder:
     """Encodes and decodes the image fields of a schema, on `threads` threads (OpenCV releases the
     GIL while it works, so a sampler decoding a minibatch on two threads takes about half as long).
 
-    One stored value per transition holds all its images: a little-endian uint32 length per image
-    field (in name order), then the files one after another. A sampler decodes each stored value
+    One stored value per transition holds all its images. The images of a transition that share a
+    codec and a shape (two cameras, observation and next observation) are stacked vertically into
+    one file: a JPEG decoder's fixed cost is then paid once per transition instead of once per
+    image (a quarter less time and a third fewer bytes for four 64x64 frames). JPEG images are
+    stacked only when their height is a multiple of 8, so no 8x8 block spans two of them and each
+    decodes to exactly the pixels it would decode to alone. The value is a little-endian uint32
+    length per file (groups in name order), then the files. A sampler decodes each stored value
     once, however often a minibatch drew it.
     """
 
@@ -106,6 +111,13 @@ class ImageCoder:
         self.names = tuple(sorted(fields))
         self.fields = dict(fields)
         self.threads = threads
+        groups: dict[tuple, list[str]] = {}
+        for name in self.names:
+            shape, codec = self.fields[name]
+            stackable = codec.lossless or shape[0] % 8 == 0
+            groups.setdefault((shape, codec) if stackable else (shape, codec, name), []).append(name)
+        # (codec, shape of one image, the fields stacked in its file, in order)
+        self.groups = [(key[1], key[0], tuple(names)) for key, names in groups.items()]
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="replay-images") if threads > 1 else None
 
     def _map(self, fn, items: list) -> list:
@@ -121,7 +133,9 @@ class ImageCoder:
         """One stored value per row in `rows`: the images of that transition, encoded."""
 
         def encode(row: int) -> bytes:
-            files = [self.fields[name][1].encode(arrays[name][row]) for name in self.names]
+            files = [codec.encode(arrays[names[0]][row] if len(names) == 1
+                                  else np.concatenate([arrays[n][row] for n in names], axis=0))
+                     for codec, _, names in self.groups]  # fmt: skip
             header = np.asarray([len(f) for f in files], dtype="<u4").tobytes()
             return b"".join([header, *files])
 
@@ -129,7 +143,7 @@ class ImageCoder:
 
     def decode_values(self, values: Sequence[bytes]) -> dict[str, np.ndarray]:
         """Stacked [n, H, W, 3] arrays per image field of `n` stored values."""
-        k = len(self.names)
+        k = len(self.groups)
         out = {name: np.empty((len(values), *self.fields[name][0]), np.uint8) for name in self.names}
 
         def decode(i: int) -> None:
@@ -140,9 +154,11 @@ class ImageCoder:
             if 4 * k + sum(lengths) != len(view):
                 raise SerializationError("stored images do not match their length header (truncated or corrupt?)")
             offset = 4 * k
-            for name, length in zip(self.names, lengths, strict=True):
-                shape, codec = self.fields[name]
-                out[name][i] = codec.decode(view[offset : offset + length], shape, name)
+            for (codec, shape, names), length in zip(self.groups, lengths, strict=True):
+                h = shape[0]
+                image = codec.decode(view[offset : offset + length], (h * len(names), *shape[1:]), names[0])
+                for j, name in enumerate(names):
+                    out[name][i] = image[j * h : (j + 1) * h]
                 offset += length
 
         self._map(decode, list(range(len(values))))

@@ -27,7 +27,7 @@ from services.store import (
     connect,
     local_redis_server,
 )
-from services.store.images import image_camera
+from services.store.images import ImageCoder, image_camera
 from services.store.local_redis import free_port
 from services.store.memory import parse_bytes, redis_memory
 from services.store.replay_layout import BLOCK_BYTES
@@ -344,6 +344,28 @@ def test_codecs_round_trip_png_exactly_and_jpeg_within_its_stated_error(size):
         ImageCodec("jpeg", 0)
     with pytest.raises(ValueError, match="png"):
         ImageCodec("webp")  # type: ignore[arg-type]
+
+
+def test_images_of_a_transition_stacked_in_one_file_decode_as_each_would_alone():
+    """Four 64x64 JPEG frames (two cameras, obs and next obs) share one file and decode to exactly the
+    pixels of four separate files; a height that is not a multiple of 8 is kept in files of its own."""
+    rng = np.random.default_rng(5)
+    jpeg = ImageCodec("jpeg", 90)
+    fields = {f"{p}_images/{c}": ((64, 64, 3), jpeg) for p in ("obs", "next_obs") for c in ("base", "wrist")}
+    fields["obs_images/side"] = ((60, 64, 3), jpeg)  # 60 rows: 8x8 blocks would span two frames
+    fields["obs_images/depthish"] = ((64, 64, 3), ImageCodec("png"))
+    coder = ImageCoder(fields, threads=2)
+    assert sorted(len(names) for _, _, names in coder.groups) == [1, 1, 4]
+    arrays = {k: np.stack([_scene(rng, shape[1], i)[: shape[0]] for i in range(3)]) for k, (shape, _) in fields.items()}
+    values = coder.encode_rows(arrays, range(3))
+    decoded = coder.decode_values(values)
+    for k, (shape, codec) in fields.items():
+        for i in range(3):
+            alone = codec.decode(codec.encode(arrays[k][i]), shape, k)
+            np.testing.assert_array_equal(decoded[k][i], alone)
+    four = next(names for _, _, names in coder.groups if len(names) == 4)
+    stacked = len(jpeg.encode(np.concatenate([arrays[k][0] for k in four])))
+    assert stacked < sum(len(jpeg.encode(arrays[k][0])) for k in four)  # one header instead of four
 
 
 def _image_rows(ids: list[int], size: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
