@@ -278,8 +278,8 @@ def images_section(client, args, rng) -> dict:
                                for part in ("online", "demo")]  # fmt: skip
                     sampler = MixedSampler(*readers)
                     sampler.sample(256, rng)
-                    lat = []
-                    for _ in range(args.image_draws):
+                    lat, deadline = [], time.monotonic() + args.image_seconds
+                    while len(lat) < args.image_draws and (len(lat) < 10 or time.monotonic() < deadline):
                         t0 = time.perf_counter()
                         sampler.sample(256, rng)
                         lat.append(time.perf_counter() - t0)
@@ -301,7 +301,8 @@ def main() -> None:
     ap.add_argument("--http-batches", type=int, default=40)
     ap.add_argument("--images", choices=("maniskill", "synthetic"), default="maniskill")
     ap.add_argument("--image-transitions", type=int, default=1024)
-    ap.add_argument("--image-draws", type=int, default=100)
+    ap.add_argument("--image-draws", type=int, default=200)
+    ap.add_argument("--image-seconds", type=float, default=15.0, help="per configuration: at least 10 draws")
     ap.add_argument("--sections", default="state,http,awac,images")
     ap.add_argument("--out")
     args = ap.parse_args()
