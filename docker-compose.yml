@@ -1,13 +1,14 @@
 # The StructRL stack on one host: Redis (persistent), a Ray head and workers, the trainer that
-# drives a run on that cluster, the inference server following that run's weights,
-# Prometheus scraping them and Grafana with the dashboards of deploy/grafana. `docker compose up` starts it; the trainer runs `structrl train`
+# drives a run on that cluster, the inference server following that run's weights, Prometheus
+# scraping them (the training actors through Ray's metrics agents) and Grafana with the
+# dashboards of deploy/grafana. `docker compose up` starts it; the trainer runs `structrl train`
 # against the Ray head with REDIS_URL pointing at the redis service. With an NVIDIA GPU, add
 # the GPU reservations: `docker compose -f docker-compose.yml -f deploy/docker-compose.gpu.yml up`.
 # CI validates this file with `docker-compose config` (tests/test_deploy.py).
 #
 # Secrets: `bash scripts/compose_secrets.sh` writes them once into .env (read by compose from
-# this directory) and deploy/secrets/api_token; until then every command here stops with a
-# message naming that script. They reach the containers as environment and a compose secret,
+# this directory) and the token files in deploy/secrets/; until then every command here stops
+# with a message naming that script. They reach the containers as environment and a compose secret,
 # never through the image or git (.gitignore, .dockerignore).
 
 x-structrl: &structrl
@@ -43,13 +44,21 @@ services:
 
   ray-head:
     <<: *structrl
-    command: ["ray", "start", "--head", "--block", "--port=6379", "--dashboard-host=0.0.0.0", "--num-cpus=1"]
+    # the training actors' metrics leave through Ray's metrics agent on each node (port 8080); the
+    # head's dashboard lists the nodes in /tmp/ray/prom_metrics_service_discovery.json, which
+    # Prometheus reads from the shared volume
+    command: ["ray", "start", "--head", "--block", "--port=6379", "--dashboard-host=0.0.0.0", "--num-cpus=1",
+              "--metrics-export-port=8080"]
+    volumes:
+      - ./runs:/app/runs
+      - ./data:/app/data
+      - ray-head-tmp:/tmp/ray
     ports:
       - "127.0.0.1:8265:8265"
 
   ray-worker:
     <<: *structrl
-    command: ["ray", "start", "--block", "--address=ray-head:6379"]
+    command: ["ray", "start", "--block", "--address=ray-head:6379", "--metrics-export-port=8080"]
     depends_on: [ray-head]
     deploy:
       replicas: 2
@@ -96,13 +105,14 @@ services:
     command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus"]
     volumes:
       - ./deploy/prometheus.yml:/etc/prometheus/prometheus.yml:ro
-      - ./runs:/runs:ro
       - prometheus-data:/prometheus
-    # the inference server's token, for its /metrics (deploy/prometheus.yml: credentials_file)
-    secrets: [structrl_api_token]
+      - ray-head-tmp:/tmp/ray:ro  # Ray's service-discovery file (and the session it links to)
+    # the tokens of the inference server's /metrics and of Ray's metrics agents
+    # (deploy/prometheus.yml: credentials_file)
+    secrets: [structrl_api_token, ray_auth_token]
     ports:
       - "127.0.0.1:9090:9090"
-    depends_on: [inference]
+    depends_on: [inference, ray-head]
 
   grafana:
     # dashboards for a training run, the inference server and the replay buffers, provisioned
@@ -118,7 +128,10 @@ services:
 volumes:
   redis-data:
   prometheus-data:
+  ray-head-tmp:
 
 secrets:
+  ray_auth_token:
+    file: "${RAY_AUTH_TOKEN_FILE:?RAY_AUTH_TOKEN_FILE is not set - run `bash scripts/compose_secrets.sh` first (writes .env)}"
   structrl_api_token:
     file: "${STRUCTRL_API_TOKEN_FILE:?STRUCTRL_API_TOKEN_FILE is not set - run `bash scripts/compose_secrets.sh` first (writes .env)}"

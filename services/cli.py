@@ -321,7 +321,8 @@ def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
         report["train"] = summary
         print(f"training history: {summary['run_dir']}/history.jsonl, evaluations: {summary['run_dir']}/evals.jsonl, "
               f"TensorBoard: {summary['run_dir']}/tensorboard, Prometheus targets: "
-              f"{summary['run_dir']}/prometheus_targets.json")  # fmt: skip
+              f"{summary['run_dir']}/prometheus_targets.json, Ray's metrics: "
+              f"{summary['run_dir']}/ray_metrics.json")  # fmt: skip
     print(f"quickstart finished in {time.perf_counter() - t0:.0f} s")
     return report
 

@@ -1,11 +1,33 @@
 """Prometheus metrics shared by the services. Each process builds its own `CollectorRegistry`
-(no module-level registry) and serves it on a port of its choosing."""
+(no module-level registry) and serves it on a port of its choosing.
+
+The rollout actors and the PPO learner are Ray actors: their metrics are also recorded through
+`ray.util.metrics`, which every Ray node's metrics agent exports on its metrics-export port,
+so any Ray cluster carries them in its own pipeline (found through Ray's Prometheus
+service-discovery file). Ray exports a metric `structrl_x` as `ray_structrl_x_1` (its namespace
+and OpenTelemetry's unit suffix); `RAY_METRIC_RELABEL` gives them back the names and the
+labels the prometheus-client endpoints use, so a dashboard reads either source.
+"""
 
 from __future__ import annotations
 
+import json
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+# Prometheus metric_relabel_configs for a scrape of Ray's metrics agents: `ray_structrl_<name>_1`
+# (+ `_total`, `_bucket`, `_sum`, `_count`) becomes `structrl_<name>` with the same suffix.
+RAY_METRIC_RELABEL = [
+    {
+        "source_labels": ["__name__"],
+        "regex": "ray_(structrl_.+)_1(_total|_bucket|_sum|_count)?",
+        "target_label": "__name__",
+        "replacement": "${1}${2}",
+    }
+]
 
 
 def serve(registry: CollectorRegistry, *, host: str = "127.0.0.1", port: int = 0) -> int:
@@ -14,47 +36,89 @@ def serve(registry: CollectorRegistry, *, host: str = "127.0.0.1", port: int = 0
     return server.server_port
 
 
+class _Recorded:
+    """One metric recorded in the process's registry and, inside a Ray worker, through
+    ray.util.metrics with the same name, description and label values."""
+
+    __slots__ = ("_prom", "_ray", "_tags")
+
+    def __init__(self, prom, ray_metric, tags: dict[str, str]) -> None:
+        self._prom, self._ray, self._tags = prom, ray_metric, tags
+
+    def inc(self, value: float = 1.0) -> None:
+        self._prom.inc(value)
+        if self._ray is not None:
+            self._ray.inc(value, tags=self._tags)
+
+    def set(self, value: float) -> None:
+        self._prom.set(value)
+        if self._ray is not None:
+            self._ray.set(value, tags=self._tags)
+
+    def observe(self, value: float) -> None:
+        self._prom.observe(value)
+        if self._ray is not None:
+            self._ray.observe(value, tags=self._tags)
+
+
+class _Metrics:
+    """Builds `_Recorded` metrics with fixed label values (one set per process)."""
+
+    def __init__(self, registry: CollectorRegistry, tags: dict[str, str]) -> None:
+        import ray
+
+        self.registry, self.tags = registry, tags
+        self._ray = ray.is_initialized()  # in an actor or a driver; elsewhere the registry only
+
+    def _make(self, prom_cls, ray_name: str, name: str, doc: str, **kw) -> _Recorded:
+        keys = list(self.tags)
+        prom = prom_cls(name, doc, keys, registry=self.registry, **kw)
+        prom = prom.labels(**self.tags) if keys else prom
+        ray_metric = None
+        if self._ray:
+            import ray.util.metrics as ray_metrics
+
+            extra = {"boundaries": list(kw.get("buckets", Histogram.DEFAULT_BUCKETS))[:-1]} if "buckets" in kw else {}
+            ray_metric = getattr(ray_metrics, ray_name)(name, description=doc, tag_keys=tuple(keys), **extra)
+        return _Recorded(prom, ray_metric, self.tags)
+
+    def counter(self, name: str, doc: str) -> _Recorded:
+        return self._make(Counter, "Counter", name, doc)
+
+    def gauge(self, name: str, doc: str) -> _Recorded:
+        return self._make(Gauge, "Gauge", name, doc)
+
+    def histogram(self, name: str, doc: str) -> _Recorded:
+        return self._make(Histogram, "Histogram", name, doc, buckets=Histogram.DEFAULT_BUCKETS)
+
+
 @dataclass
 class RolloutMetrics:
     registry: CollectorRegistry
-    env_steps: Counter
-    episodes: Counter
-    successes: Counter
-    segments: Counter
-    policy_version: Gauge
-    steps_per_second: Gauge
-    segment_seconds: Histogram
-    redis_retries: Counter
+    env_steps: _Recorded
+    episodes: _Recorded
+    successes: _Recorded
+    segments: _Recorded
+    policy_version: _Recorded
+    steps_per_second: _Recorded
+    segment_seconds: _Recorded
+    redis_retries: _Recorded
 
     @classmethod
     def create(cls, worker: str) -> RolloutMetrics:
-        r = CollectorRegistry()
-        labels = {"worker": worker}
+        m = _Metrics(CollectorRegistry(), {"worker": worker})
         return cls(
-            registry=r,
-            env_steps=Counter("structrl_rollout_env_steps", "Env steps executed", ["worker"], registry=r).labels(
-                **labels
+            registry=m.registry,
+            env_steps=m.counter("structrl_rollout_env_steps", "Env steps executed"),
+            episodes=m.counter("structrl_rollout_episodes", "Episodes finished"),
+            successes=m.counter("structrl_rollout_successes", "Successful episodes"),
+            segments=m.counter("structrl_rollout_segments", "Segments pushed"),
+            policy_version=m.gauge("structrl_rollout_policy_version", "Policy version acting"),
+            steps_per_second=m.gauge("structrl_rollout_env_steps_per_second", "Env steps/s of the last segment"),
+            segment_seconds=m.histogram("structrl_rollout_segment_seconds", "Time to collect a segment"),
+            redis_retries=m.counter(
+                "structrl_rollout_redis_retries", "Redis operations retried while Redis was unreachable"
             ),
-            episodes=Counter("structrl_rollout_episodes", "Episodes finished", ["worker"], registry=r).labels(**labels),
-            successes=Counter("structrl_rollout_successes", "Successful episodes", ["worker"], registry=r).labels(
-                **labels
-            ),
-            segments=Counter("structrl_rollout_segments", "Segments pushed", ["worker"], registry=r).labels(**labels),
-            policy_version=Gauge(
-                "structrl_rollout_policy_version", "Policy version acting", ["worker"], registry=r
-            ).labels(**labels),
-            steps_per_second=Gauge(
-                "structrl_rollout_env_steps_per_second", "Env steps/s of the last segment", ["worker"], registry=r
-            ).labels(**labels),
-            segment_seconds=Histogram(
-                "structrl_rollout_segment_seconds", "Time to collect a segment", ["worker"], registry=r
-            ).labels(**labels),
-            redis_retries=Counter(
-                "structrl_rollout_redis_retries",
-                "Redis operations retried while Redis was unreachable",
-                ["worker"],
-                registry=r,
-            ).labels(**labels),
         )
 
 
@@ -80,40 +144,36 @@ LEARNER_GAUGES = (
 @dataclass
 class LearnerMetrics:
     registry: CollectorRegistry
-    updates: Counter
-    policy_version: Gauge
-    queue_depth: Gauge
-    stale_dropped: Gauge
-    staleness: Gauge
-    update_seconds: Histogram
-    env_steps: Counter
-    success_rate: Gauge
-    eval_success: Gauge
-    redis_retries: Counter
-    stats: dict[str, Gauge]
+    updates: _Recorded
+    policy_version: _Recorded
+    queue_depth: _Recorded
+    stale_dropped: _Recorded
+    staleness: _Recorded
+    update_seconds: _Recorded
+    env_steps: _Recorded
+    success_rate: _Recorded
+    eval_success: _Recorded
+    redis_retries: _Recorded
+    stats: dict[str, _Recorded]
 
     @classmethod
     def create(cls) -> LearnerMetrics:
-        r = CollectorRegistry()
+        m = _Metrics(CollectorRegistry(), {})
         return cls(
-            registry=r,
-            updates=Counter("structrl_learner_updates", "PPO updates", registry=r),
-            policy_version=Gauge("structrl_learner_policy_version", "Newest published policy version", registry=r),
-            queue_depth=Gauge("structrl_rollout_queue_depth", "Segments waiting in the rollout queue", registry=r),
-            stale_dropped=Gauge("structrl_rollout_stale_dropped", "Segments dropped as too stale", registry=r),
-            staleness=Gauge("structrl_learner_batch_staleness", "Mean version lag of consumed segments", registry=r),
-            update_seconds=Histogram("structrl_learner_update_seconds", "Time of one PPO update", registry=r),
-            env_steps=Counter("structrl_learner_env_steps", "Env steps consumed by the learner", registry=r),
-            success_rate=Gauge(
-                "structrl_train_success_rate", "Success rate of episodes in the last update", registry=r
+            registry=m.registry,
+            updates=m.counter("structrl_learner_updates", "PPO updates"),
+            policy_version=m.gauge("structrl_learner_policy_version", "Newest published policy version"),
+            queue_depth=m.gauge("structrl_rollout_queue_depth", "Segments waiting in the rollout queue"),
+            stale_dropped=m.gauge("structrl_rollout_stale_dropped", "Segments dropped as too stale"),
+            staleness=m.gauge("structrl_learner_batch_staleness", "Mean version lag of consumed segments"),
+            update_seconds=m.histogram("structrl_learner_update_seconds", "Time of one PPO update"),
+            env_steps=m.counter("structrl_learner_env_steps", "Env steps consumed by the learner"),
+            success_rate=m.gauge("structrl_train_success_rate", "Success rate of episodes in the last update"),
+            eval_success=m.gauge("structrl_eval_success_rate", "Success at end on the fixed evaluation seeds"),
+            redis_retries=m.counter(
+                "structrl_learner_redis_retries", "Redis operations retried while Redis was unreachable"
             ),
-            eval_success=Gauge(
-                "structrl_eval_success_rate", "Success at end on the fixed evaluation seeds", registry=r
-            ),
-            redis_retries=Counter(
-                "structrl_learner_redis_retries", "Redis operations retried while Redis was unreachable", registry=r
-            ),
-            stats={k: Gauge(f"structrl_learner_{k}", f"PPO diagnostic {k}", registry=r) for k in LEARNER_GAUGES},
+            stats={k: m.gauge(f"structrl_learner_{k}", f"PPO diagnostic {k}") for k in LEARNER_GAUGES},
         )
 
 
@@ -282,3 +342,44 @@ class AWACMetrics:
             ),
             min_size=Gauge("structrl_awac_rate_limit_min_size", "Transitions stored before the first draw", registry=r),
         )  # fmt: skip
+
+
+# The name of Ray's Prometheus service-discovery file (its dashboard writes it in the session directory).
+RAY_DISCOVERY_FILE = "prom_metrics_service_discovery.json"
+
+
+def write_ray_discovery(run_dir: Path) -> dict:
+    """Where Prometheus finds the Ray cluster's metrics agents, written to `run_dir/ray_metrics.json`:
+    the service-discovery file, this node's metrics-export port and the token file a scrape needs.
+
+    Ray's dashboard writes the discovery file into the session directory (linked from
+    /tmp/ray/); a Ray started without the dashboard (a local `structrl train`) writes none, so
+    the same content, every alive node's metrics-export address under job "ray", goes to
+    `run_dir/prom_metrics_service_discovery.json` instead. From Ray 2.61 the agents answer only
+    requests carrying the cluster's token (RAY_AUTH_MODE=token, the default): Prometheus sends
+    the file named here (`authorization: credentials_file:`).
+    """
+    import ray
+
+    # the session directory has no public accessor; Ray's own discovery writer uses the same one
+    session = Path(ray._private.worker.global_worker.node.get_session_dir_path())  # noqa: SLF001
+    nodes = [n for n in ray.nodes() if n["Alive"]]
+    here = ray.get_runtime_context().get_node_id()
+    sd_file = session / RAY_DISCOVERY_FILE
+    if not sd_file.exists():
+        sd_file = run_dir / RAY_DISCOVERY_FILE
+        targets = [f"{n['NodeManagerAddress']}:{n['MetricsExportPort']}" for n in nodes]
+        tmp = sd_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps([{"labels": {"job": "ray"}, "targets": targets}]))
+        tmp.replace(sd_file)  # atomic: Prometheus may read it at any time
+    token_file = Path(os.environ.get("RAY_AUTH_TOKEN_PATH") or Path.home() / ".ray" / "auth_token")
+    auth = os.environ.get("RAY_AUTH_MODE", "token") != "disabled"
+    record = {
+        "service_discovery_file": str(sd_file),
+        "metrics_export_port": next((n["MetricsExportPort"] for n in nodes if n["NodeID"] == here), None),
+        # None with auth on: the token is in RAY_AUTH_TOKEN only
+        "auth_token_file": str(token_file) if auth and token_file.exists() else None,
+        "metric_relabel_configs": RAY_METRIC_RELABEL,
+    }
+    (run_dir / "ray_metrics.json").write_text(json.dumps(record, indent=2))
+    return record

@@ -3,8 +3,11 @@
 The composition root of a training run. It starts (or joins) Ray and Redis, creates the learner
 actor, the rollout actors and an evaluation actor, drives updates until the env-step budget is
 spent, evaluates on fixed seeds, checkpoints, and writes TensorBoard logs and a JSON-lines
-history. The learner and every rollout actor serve their own Prometheus metrics; the trainer
-writes their addresses (from Redis) to <run_dir>/prometheus_targets.json for file-based discovery.
+history. The learner and every rollout actor record their metrics through ray.util.metrics, which
+each Ray node's metrics agent exports on its metrics-export port (a local Ray's is
+`--ray-metrics-export-port`); the trainer writes where Prometheus finds those agents to
+<run_dir>/ray_metrics.json (services.metrics.write_ray_discovery). The actors also serve their
+own registries, their addresses (from Redis) in <run_dir>/prometheus_targets.json.
 
 Locally (`ray.init()` on this machine, a redis-server it starts itself) or on a cluster
 (`RAY_ADDRESS`, `REDIS_URL`; `ray job submit -- structrl train ...`).
@@ -28,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
+from services.metrics import write_ray_discovery
 from services.presets import TASKS, method
 from services.process import StopSignals, init_process, keep_signal_handlers, stop_on_signals
 from services.rollout.worker import RolloutWorker, WorkerConfig
@@ -76,6 +80,8 @@ class TrainConfig:
     # the local redis-server's memory budget ("2gb", "512mb"): past it writes are refused, nothing is evicted
     redis_maxmemory: str = DEFAULT_MAXMEMORY
     ray_address: str | None = None  # default: $RAY_ADDRESS, else a local Ray
+    # a local Ray's metrics-export port (its metrics agent's Prometheus endpoint); None: Ray picks one
+    ray_metrics_export_port: int | None = 8080
     torch_threads: int = 1
     tensorboard: bool = True
 
@@ -192,7 +198,7 @@ class Trainer:
             else:
                 # address="local": a new local instance, never a `ray start` cluster found on the machine
                 ray.init(address="local", num_cpus=max(2, os.cpu_count() or 2), include_dashboard=False,
-                         logging_level="WARNING")  # fmt: skip
+                         logging_level="WARNING", _metrics_export_port=self.cfg.ray_metrics_export_port)  # fmt: skip
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> Run:
@@ -252,7 +258,9 @@ class Trainer:
         return self.run
 
     def _write_targets(self) -> None:
-        """Prometheus file_sd targets for the learner and every rollout actor."""
+        """Prometheus file_sd targets for the learner and every rollout actor, and where Ray's
+        metrics agents are (the nodes may have changed)."""
+        write_ray_discovery(self.run_dir)
         client = connect(self.run.redis_url)
         raw = self.redis(lambda: client.hgetall(run_key(self.run_id, "metrics_targets")))
         targets = {k.decode(): v.decode() for k, v in raw.items()}

@@ -22,7 +22,7 @@ def _compose(project: Path, *files: str) -> subprocess.CompletedProcess:
     return subprocess.run(args, capture_output=True, text=True, timeout=120, cwd=project, env=env)
 
 
-COMPOSE_SECRETS = ("RAY_AUTH_TOKEN", "STRUCTRL_API_TOKEN", "STRUCTRL_API_TOKEN_FILE")
+COMPOSE_SECRETS = ("RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_FILE", "STRUCTRL_API_TOKEN", "STRUCTRL_API_TOKEN_FILE")
 
 
 def _fresh_clone(tmp_path: Path) -> Path:
@@ -56,8 +56,9 @@ def test_compose_config_fails_before_the_secrets_command_and_passes_after(tmp_pa
 
     _secrets_command(project)
     env = _dotenv(project / ".env")
-    token_file = project / "deploy/secrets/api_token"
+    token_file, ray_token_file = project / "deploy/secrets/api_token", project / "deploy/secrets/ray_auth_token"
     assert set(COMPOSE_SECRETS) <= set(env) and token_file.read_text() == env["STRUCTRL_API_TOKEN"]
+    assert ray_token_file.read_text() == env["RAY_AUTH_TOKEN"]
     assert len(env["RAY_AUTH_TOKEN"]) == 64 and env["RAY_AUTH_TOKEN"] != env["STRUCTRL_API_TOKEN"]
     assert (project / ".env").stat().st_mode & 0o077 == 0  # the owner's only
 
@@ -68,19 +69,26 @@ def test_compose_config_fails_before_the_secrets_command_and_passes_after(tmp_pa
     for name in ("ray-head", "ray-worker", "learner"):
         assert services[name]["environment"]["RAY_AUTH_TOKEN"] == env["RAY_AUTH_TOKEN"], name
     assert services["inference"]["environment"]["STRUCTRL_API_TOKEN"] == env["STRUCTRL_API_TOKEN"]
-    (secret,) = services["prometheus"]["secrets"]
-    assert Path(cfg["secrets"][secret["source"]]["file"]) == token_file
-    prom = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
-    (inference,) = (j for j in prom["scrape_configs"] if j["job_name"] == "structrl-inference")
-    assert inference["authorization"]["credentials_file"] == f"/run/secrets/{secret['source']}"
+    secrets = {Path(cfg["secrets"][x["source"]]["file"]): x["source"] for x in services["prometheus"]["secrets"]}
+    assert set(secrets) == {token_file, ray_token_file}
+    prom = {j["job_name"]: j for j in yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())["scrape_configs"]}
+    assert prom["structrl-inference"]["authorization"]["credentials_file"] == f"/run/secrets/{secrets[token_file]}"
+    assert prom["ray"]["authorization"]["credentials_file"] == f"/run/secrets/{secrets[ray_token_file]}"
+    # Ray's metrics agents on a fixed port on every node; the head's /tmp/ray (its discovery file) in Prometheus
+    for name in ("ray-head", "ray-worker"):
+        assert "--metrics-export-port=8080" in services[name]["command"], name
+    ray_tmp = [v for v in services["ray-head"]["volumes"] if v.endswith(":/tmp/ray") or v.endswith(":/tmp/ray:rw")]
+    (volume,) = [v.split(":")[0] for v in ray_tmp]
+    assert f"{volume}:/tmp/ray:ro" in services["prometheus"]["volumes"]
+    assert prom["ray"]["file_sd_configs"][0]["files"][0].startswith("/tmp/ray/")
 
-    before = {p: p.read_bytes() for p in (project / ".env", token_file)}
+    before = {p: p.read_bytes() for p in (project / ".env", token_file, ray_token_file)}
     _secrets_command(project)
     assert {p: p.read_bytes() for p in before} == before  # never overwritten
 
-    ignored = subprocess.run(["git", "check-ignore", ".env", "deploy/secrets/api_token"], cwd=ROOT,
-                             capture_output=True, text=True)  # fmt: skip
-    assert ignored.stdout.split() == [".env", "deploy/secrets/api_token"]
+    paths = [".env", "deploy/secrets/api_token", "deploy/secrets/ray_auth_token"]
+    ignored = subprocess.run(["git", "check-ignore", *paths], cwd=ROOT, capture_output=True, text=True)
+    assert ignored.stdout.split() == paths
     dockerignore = (ROOT / ".dockerignore").read_text().splitlines()
     assert ".env" in dockerignore and "deploy/secrets/" in dockerignore
 
@@ -107,44 +115,37 @@ def _prometheus_api(url: str, path: str, **params) -> dict:
     return body["data"]
 
 
-def test_prometheus_scrapes_the_inference_server_and_the_training_run(tmp_path):
-    """The real Prometheus binary, run on deploy/prometheus.yml with its two targets pointed at real
-    metrics endpoints on loopback (the compose network's `inference:8000`, the run directory's
-    prometheus_targets.json in the layout `structrl train` writes), scrapes both: the targets are
-    up and the series they export arrive with their values."""
-    import json
+def test_prometheus_scrapes_the_inference_server_and_reads_rays_discovery_file(tmp_path):
+    """The real Prometheus binary, run on deploy/prometheus.yml with the inference target pointed at
+    a real metrics endpoint on loopback (the compose network's `inference:8000`) and its token file
+    at a local path, scrapes it with the token: the target is up and its series arrive with their
+    values. The Ray job reads Ray's discovery file from the head's /tmp/ray with the Ray token;
+    tests/services/test_ray_metrics.py runs that job against a real Ray."""
     import socket
     import time
 
     import httpx
 
-    from services.metrics import InferenceMetrics, LearnerMetrics, RolloutMetrics, serve
+    from services.metrics import RAY_METRIC_RELABEL, InferenceMetrics, serve
 
     cfg = yaml.safe_load((ROOT / "deploy/prometheus.yml").read_text())
     jobs = {job["job_name"]: job for job in cfg["scrape_configs"]}
+    assert set(jobs) == {"structrl-inference", "ray"}
     assert jobs["structrl-inference"]["static_configs"][0]["targets"] == ["inference:8000"]
-    (path,) = jobs["structrl-train"]["file_sd_configs"][0]["files"]
-    assert path.endswith("/prometheus_targets.json") and "*" not in path.rsplit("/", 1)[0]
+    assert jobs["ray"]["file_sd_configs"][0]["files"] == ["/tmp/ray/prom_metrics_service_discovery.json"]
+    assert jobs["ray"]["authorization"]["credentials_file"] == "/run/secrets/ray_auth_token"
+    assert jobs["ray"]["metric_relabel_configs"] == RAY_METRIC_RELABEL
 
-    inference, learner, worker = InferenceMetrics.create(), LearnerMetrics.create(), RolloutMetrics.create("worker-0")
+    inference = InferenceMetrics.create()
     inference.requests.labels("/act", "200").inc(3)
-    learner.updates.inc(2)
-    worker.env_steps.inc(160)
-    ports = {name: serve(m.registry) for name, m in (("inference", inference), ("learner", learner),
-                                                        ("worker-0", worker))}  # fmt: skip
-    run_dir = tmp_path / "runs" / "structrl-PushCube-v1-s0"
-    run_dir.mkdir(parents=True)
-    sd = [{"targets": [f"127.0.0.1:{ports[name]}"], "labels": {"job": "structrl", "component": name,
-                                                                "run": run_dir.name}}
-          for name in ("learner", "worker-0")]  # fmt: skip
-    (run_dir / "prometheus_targets.json").write_text(json.dumps(sd))
+    port = serve(inference.registry)
 
-    # the deploy file with its addresses made local and its intervals shortened
+    # the deploy file with its address and token file made local and its intervals shortened
     cfg["global"] = {**cfg["global"], "scrape_interval": "1s", "evaluation_interval": "1s"}
-    jobs["structrl-inference"]["static_configs"][0]["targets"] = [f"127.0.0.1:{ports['inference']}"]
+    jobs["structrl-inference"]["static_configs"][0]["targets"] = [f"127.0.0.1:{port}"]
     (tmp_path / "api_token").write_text("t0ken")  # what compose mounts as the secret
     jobs["structrl-inference"]["authorization"]["credentials_file"] = str(tmp_path / "api_token")
-    jobs["structrl-train"]["file_sd_configs"][0]["files"] = [str(run_dir / "prometheus_targets.json")]
+    cfg["scrape_configs"] = [jobs["structrl-inference"]]
     (tmp_path / "prometheus.yml").write_text(yaml.safe_dump(cfg, sort_keys=False))
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -158,31 +159,21 @@ def test_prometheus_scrapes_the_inference_server_and_the_training_run(tmp_path):
         proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         deadline = time.monotonic() + 60
-        up: dict[str, set[str]] = {}
+        up: set[str] = set()
         while time.monotonic() < deadline:
             assert proc.poll() is None, (tmp_path / "prometheus.log").read_text()
             try:
                 targets = _prometheus_api(url, "targets")["activeTargets"]
             except httpx.TransportError:  # not listening yet
                 targets = []
-            up = {}
-            for t in targets:
-                if t["health"] == "up":
-                    up.setdefault(t["scrapePool"], set()).add(t["labels"].get("component", t["labels"]["instance"]))
-            if up == {"structrl-inference": {f"127.0.0.1:{ports['inference']}"},
-                      "structrl-train": {"learner", "worker-0"}}:  # fmt: skip
+            up = {t["labels"]["instance"] for t in targets if t["health"] == "up"}
+            if up == {f"127.0.0.1:{port}"}:
                 break
             time.sleep(0.5)
         else:
             raise AssertionError(f"targets up after 60 s: {up}\n{(tmp_path / 'prometheus.log').read_text()}")
-
-        def series(query: str) -> dict[str, float]:
-            result = _prometheus_api(url, "query", query=query)["result"]
-            return {r["metric"].get("component", r["metric"]["job"]): float(r["value"][1]) for r in result}
-
-        assert series('structrl_inference_requests_total{endpoint="/act",status="200"}') == {"structrl-inference": 3}
-        assert series('structrl_learner_updates_total{job="structrl",run="structrl-PushCube-v1-s0"}') == {"learner": 2}
-        assert series('structrl_rollout_env_steps_total{worker="worker-0"}') == {"worker-0": 160}
+        result = _prometheus_api(url, "query", query='structrl_inference_requests_total{endpoint="/act",status="200"}')
+        assert [float(r["value"][1]) for r in result["result"]] == [3]
     finally:
         proc.terminate()
         try:
