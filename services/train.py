@@ -80,8 +80,9 @@ class TrainConfig:
     # the local redis-server's memory budget ("2gb", "512mb"): past it writes are refused, nothing is evicted
     redis_maxmemory: str = DEFAULT_MAXMEMORY
     ray_address: str | None = None  # default: $RAY_ADDRESS, else a local Ray
-    # a local Ray's metrics-export port (its metrics agent's Prometheus endpoint); None: Ray picks one
-    ray_metrics_export_port: int | None = 8080
+    # a local Ray's metrics-export port (its metrics agent's Prometheus endpoint); None: a free port
+    # that Ray picks (two runs on one machine never collide); either way <run_dir>/ray_metrics.json names it
+    ray_metrics_export_port: int | None = None
     torch_threads: int = 1
     tensorboard: bool = True
 
