@@ -27,11 +27,8 @@ from services.inference.server import ServeConfig, build_app
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
 from structrl.agent import Agent
-from structrl.checkpoint import PolicyConfig, save_checkpoint
 from structrl.client import AsyncPolicyClient, PolicyClient, PolicyServerError
 from structrl.data.normalize import NormStats
-from structrl.envs.groups import CONTROL_MODE_GROUPS
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 from structrl.wire import jsonable, packb
 
 S, C, D = 25, 5, 7
@@ -39,16 +36,11 @@ CAPACITY = 1000
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
+def checkpoint(tiny_checkpoint) -> str:
     """A random (untrained) policy with PushCube-v1's shapes and non-trivial normalisation."""
-    torch.manual_seed(0)
-    cfg = FlowModelConfig(state_dim=S, action_dim=D, chunk_size=C, width=32, depth=1, heads=2,
-                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
     rng = np.random.default_rng(0)
     stats = NormStats(rng.normal(size=S), rng.uniform(0.5, 2, S), rng.normal(size=D) * 0.1, rng.uniform(0.5, 2, D))
-    path = tmp_path_factory.mktemp("ckpt") / "policy"
-    return str(save_checkpoint(path, model=TransformerFlow(cfg), policy=PolicyConfig("PushCube-v1", "pd_ee_delta_pose"),
-                               stats=stats, step=0))  # fmt: skip
+    return tiny_checkpoint("PushCube-v1", state_dim=S, action_dim=D, chunk_size=C, stats=stats, name="ckpt")
 
 
 @contextmanager

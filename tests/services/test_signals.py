@@ -27,16 +27,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-import torch
 
 from services.process import Stopped, StopSignals, keep_signal_handlers, stop_on_signals
 from services.store import ReplayBuffer, RunRegistry, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
-from structrl.checkpoint import PolicyConfig, load_checkpoint, save_checkpoint
+from structrl.checkpoint import load_checkpoint
 from structrl.client import ChunkTransition, PolicyClient, transitions_batch
-from structrl.data.normalize import NormStats
-from structrl.envs.groups import CONTROL_MODE_GROUPS
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 ROOT = Path(__file__).resolve().parents[2]
 S, C, D = 42, 5, 7  # PickCube-v1's state size (test_stack checks it), chunk size, action size
@@ -210,14 +206,9 @@ def test_a_library_that_sets_its_own_sigterm_handler_leaves_ours_in_place():
 
 # ---------------------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
+def checkpoint(tiny_checkpoint) -> str:
     """An untrained PickCube-v1 policy: these tests need a policy to run, not a good one."""
-    torch.manual_seed(0)
-    cfg = FlowModelConfig(state_dim=S, action_dim=D, chunk_size=C, width=32, depth=1, heads=2,
-                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
-    stats = NormStats(np.zeros(S), np.ones(S), np.zeros(D), np.ones(D))
-    return str(save_checkpoint(tmp_path_factory.mktemp("signals") / "sft", model=TransformerFlow(cfg), stats=stats,
-                               policy=PolicyConfig("PickCube-v1", "pd_ee_delta_pose"), step=0))  # fmt: skip
+    return tiny_checkpoint("PickCube-v1", state_dim=S, action_dim=D, chunk_size=C, name="signals")
 
 
 def _ready(url: str) -> Callable[[], bool]:

@@ -14,31 +14,20 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
-import torch
 
 from services.awac_run import AWACOptions
 from services.stack import StackUpConfig, _alive, down, restart, status, up
 from services.store import ReplayBuffer, WeightStore, connect
-from structrl.checkpoint import PolicyConfig, save_checkpoint
-from structrl.data.normalize import NormStats
-from structrl.envs.groups import CONTROL_MODE_GROUPS
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 ROOT = Path(__file__).resolve().parents[2]
 PICKCUBE_STATE = 42  # PickCube-v1 state observation size (checked in the test below)
 
 
 @pytest.fixture(scope="module")
-def pick_checkpoint(tmp_path_factory) -> str:
+def pick_checkpoint(tiny_checkpoint) -> str:
     """An untrained PickCube-v1 policy (the corrector provides the successes)."""
-    torch.manual_seed(0)
-    cfg = FlowModelConfig(state_dim=PICKCUBE_STATE, action_dim=7, chunk_size=5, width=32, depth=1, heads=2,
-                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
-    stats = NormStats(np.zeros(PICKCUBE_STATE), np.ones(PICKCUBE_STATE), np.zeros(7), np.ones(7))
-    return str(save_checkpoint(tmp_path_factory.mktemp("stack") / "sft", model=TransformerFlow(cfg), stats=stats,
-                               policy=PolicyConfig("PickCube-v1", "pd_ee_delta_pose"), step=0))  # fmt: skip
+    return tiny_checkpoint("PickCube-v1", state_dim=PICKCUBE_STATE, name="stack")
 
 
 def _wait(predicate, what: str, timeout: float = 90.0) -> None:
