@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import redis
 
-from services.learner.scaffold import LearnerScaffold
+from services.learner.scaffold import LearnerScaffold, ScaffoldedService
 from services.metrics import AWAC_GAUGES, AWACMetrics
 from services.store import MixedSampler, ReplayBuffer
 from services.store.memory import redis_memory
@@ -68,7 +68,7 @@ class AWACLearnerConfig:
             raise ValueError("critic_warmup must be >= 0 and min_transitions >= 1")
 
 
-class AWACService:
+class AWACService(ScaffoldedService):
     """Replay -> updates at the configured UTD -> weight store, checkpoints (see the module docstring)."""
 
     def __init__(self, cfg: AWACLearnerConfig, *, client: redis.Redis, run_id: str, replay: str, capacity: int) -> None:
@@ -95,17 +95,6 @@ class AWACService:
         self.publish()
         self.metrics_port = self.scaffold.serve_metrics(self.metrics.registry, port=cfg.metrics_port)
         self.last: dict[str, float] = {}
-
-    @property
-    def version(self) -> int:
-        return self.scaffold.version
-
-    @property
-    def resumed_from(self) -> str | None:
-        return self.scaffold.resumed_from
-
-    def publish(self) -> int:
-        return self.scaffold.publish(self.learner.agent)
 
     def replay_sizes(self) -> dict[str, int]:
         """Transitions stored now in the online and demo buffers."""

@@ -17,7 +17,7 @@ from functools import partial
 
 import numpy as np
 
-from services.learner.scaffold import LearnerScaffold
+from services.learner.scaffold import LearnerScaffold, ScaffoldedService
 from services.metrics import LearnerMetrics
 from services.process import init_process
 from services.store import RolloutQueue, connect
@@ -43,7 +43,7 @@ class PPOLearnerConfig:
     metrics_port: int | None = 0
 
 
-class PPOLearnerService:
+class PPOLearnerService(ScaffoldedService):
     """Rollout queue -> PPO updates -> weight store, checkpoints on request (see the module docstring)."""
 
     def __init__(self, cfg: PPOLearnerConfig, *, redis_url: str, run_id: str) -> None:
@@ -74,17 +74,6 @@ class PPOLearnerService:
     @property
     def agent(self) -> Agent:
         return self.learner.agent
-
-    @property
-    def version(self) -> int:
-        return self.scaffold.version
-
-    @property
-    def resumed_from(self) -> str | None:
-        return self.scaffold.resumed_from
-
-    def publish(self) -> int:
-        return self.scaffold.publish(self.agent)
 
     def step(self, *, timeout: float = 600.0) -> dict:
         """Gather `segments_per_update` fresh segments, update, publish; returns statistics."""

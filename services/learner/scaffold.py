@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import redis
 import torch
@@ -114,3 +114,22 @@ class LearnerScaffold:
 
 
 __all__ = ["LearnerScaffold", "Resumable"]
+
+
+class ScaffoldedService:
+    """What a learner service shows of its scaffold: its version, where it resumed from, and
+    publishing its learner's agent. Subclasses set `scaffold` and `learner` (with an `agent`)."""
+
+    scaffold: LearnerScaffold
+    learner: Any
+
+    @property
+    def version(self) -> int:
+        return self.scaffold.version
+
+    @property
+    def resumed_from(self) -> str | None:
+        return self.scaffold.resumed_from
+
+    def publish(self) -> int:
+        return self.scaffold.publish(self.learner.agent)
