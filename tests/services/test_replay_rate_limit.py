@@ -8,16 +8,11 @@ import time
 
 import numpy as np
 import pytest
-import torch
 
 from services.learner.awac import AWACLearnerConfig, AWACService
 from services.store import ReplayBuffer
 from services.store.rate_limit import RateLimit, RateLimiter
-from structrl.checkpoint import PolicyConfig, save_checkpoint
-from structrl.data.normalize import NormStats
-from structrl.envs.groups import CONTROL_MODE_GROUPS
 from structrl.learners.awac import AWACUpdateConfig
-from structrl.models.state_flow import FlowModelConfig, TransformerFlow
 
 S, C, D = 6, 3, 7
 
@@ -53,13 +48,8 @@ def test_the_limiter_allows_what_a_draw_by_draw_check_allows_and_never_more(min_
 
 
 @pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory) -> str:
-    torch.manual_seed(0)
-    cfg = FlowModelConfig(state_dim=S, action_dim=D, chunk_size=C, width=16, depth=1, heads=2,
-                          groups=CONTROL_MODE_GROUPS["pd_ee_delta_pose"].to_dict())  # fmt: skip
-    stats = NormStats(np.zeros(S), np.ones(S), np.zeros(D), np.ones(D))
-    return str(save_checkpoint(tmp_path_factory.mktemp("rl") / "sft", model=TransformerFlow(cfg), stats=stats,
-                               policy=PolicyConfig("PickCube-v1", "pd_ee_delta_pose"), step=0))  # fmt: skip
+def checkpoint(tiny_checkpoint) -> str:
+    return tiny_checkpoint("PickCube-v1", state_dim=S, action_dim=D, chunk_size=C, width=16, name="rl")
 
 
 def _transitions(rng, n: int) -> dict[str, np.ndarray]:
