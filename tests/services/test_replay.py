@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 
+import httpx
 import numpy as np
 import pytest
 import redis
@@ -494,3 +495,47 @@ def test_a_reader_killed_mid_draw_and_a_redis_restart_lose_no_acknowledged_trans
             assert set(batch["id"][:128].tolist()) <= set(acked)
         client.close()
         fresh.close()
+
+
+def test_transitions_past_the_budget_are_refused_with_507_counted_and_taken_once_there_is_room(tiny_checkpoint):
+    import uvicorn
+
+    from services.inference.server import ServeConfig, build_app
+    from structrl.client import PolicyClient, PolicyServerError
+
+    ckpt = tiny_checkpoint("PickCube-v1", state_dim=9, name="budget")
+    with local_redis_server(maxmemory="64mb") as url:
+        client = connect(url)
+        app = build_app(ServeConfig(checkpoint=ckpt, replay="m", replay_capacity=100_000), redis_url=url)
+        port = free_port()
+        server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        try:
+            deadline = time.monotonic() + 20
+            while not server.started:
+                assert thread.is_alive() and time.monotonic() < deadline
+                time.sleep(0.02)
+            policy = PolicyClient(f"http://127.0.0.1:{port}", retries=0)
+            rng = np.random.default_rng(0)
+            n, c, d = 256, 5, 7
+            f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+            body = {"observation": {"state": f32(n, 9)}, "next_observation": {"state": f32(n, 9)},
+                    "action": f32(n, c, d), "rewards": np.zeros((n, c), np.float32), "done": np.zeros(n, bool),
+                    "transition_id": [f"r{i}" for i in range(n)]}  # fmt: skip
+            assert policy.send_transitions(body)["accepted"] == n
+            client.config_set("maxmemory", 1)  # Redis past its budget: every write would cross it
+            with pytest.raises(PolicyServerError) as refused:
+                policy.send_transitions({**body, "transition_id": [f"s{i}" for i in range(n)]})
+            assert refused.value.status == 507 and "maxmemory" in str(refused.value)
+            metrics = httpx.get(f"http://127.0.0.1:{port}/metrics").text
+            assert f'structrl_inference_transitions_rejected_total{{reason="memory_budget"}} {float(n)}' in metrics
+            assert ReplayBuffer(client, "m-online", capacity=100_000).inserts() == n  # nothing of it written
+            client.config_set("maxmemory", 0)
+            again = policy.send_transitions({**body, "transition_id": [f"s{i}" for i in range(n)]})
+            assert again["accepted"] == n and again["online_size"] == 2 * n
+            policy.close()
+        finally:
+            server.should_exit = True
+            thread.join(20)
+        client.close()
