@@ -277,6 +277,7 @@ class AWACMetrics:
     sample_seconds: Histogram
     replay_bytes: Gauge  # labels: buffer
     replay_capacity: Gauge  # labels: buffer
+    replay_evicted: Gauge  # labels: buffer
     replay_capacity_bytes: Gauge  # labels: buffer
     redis_used_bytes: Gauge
     redis_max_bytes: Gauge
@@ -315,6 +316,10 @@ class AWACMetrics:
             replay_bytes=Gauge("structrl_replay_bytes", "Bytes a replay buffer holds in Redis", ["buffer"], registry=r),
             replay_capacity=Gauge(
                 "structrl_replay_capacity", "Transitions a replay buffer holds when full", ["buffer"], registry=r
+            ),
+            replay_evicted=Gauge(
+                "structrl_replay_evicted", "Transitions a replay buffer overwrote, oldest first (inserts - capacity)",
+                ["buffer"], registry=r,
             ),
             replay_capacity_bytes=Gauge(
                 "structrl_replay_capacity_bytes", "Bytes a replay buffer will hold when full (at its mean so far)",

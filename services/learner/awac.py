@@ -158,6 +158,7 @@ class AWACService(ScaffoldedService):
             m.replay_size.labels(name).set(min(inserts, buf.capacity))
             m.replay_inserts.labels(name).set(inserts)
             m.replay_capacity.labels(name).set(buf.capacity)
+            m.replay_evicted.labels(name).set(max(0, inserts - buf.capacity))
         for reason in ("min_size", "ratio"):
             m.rate_limited.labels(reason).set(float(state.reason == reason))
         m.samples.set(state.samples)

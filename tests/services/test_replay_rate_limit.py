@@ -73,10 +73,10 @@ def test_the_learner_waits_for_the_minimum_size_and_the_ratio_and_goes_on_when_t
     cfg = AWACLearnerConfig(checkpoint=checkpoint, run_dir=str(tmp_path), batch_size=16, utd=0.5, min_transitions=16,
                             critic_warmup=10_000, checkpoint_every=10_000, metrics_port=None,
                             awac=AWACUpdateConfig(critic_hidden=16), memory_every_s=0.0)  # fmt: skip
-    service = AWACService(cfg, client=redis_client, run_id="rl", replay="rl", capacity=1000)
+    service = AWACService(cfg, client=redis_client, run_id="rl", replay="rl", capacity=40)
     metric = lambda name, **labels: service.metrics.registry.get_sample_value(name, labels)  # noqa: E731
-    robot = ReplayBuffer(other_client, "rl-online", capacity=1000)
-    demos = ReplayBuffer(other_client, "rl-demo", capacity=1000)
+    robot = ReplayBuffer(other_client, "rl-online", capacity=40)
+    demos = ReplayBuffer(other_client, "rl-demo", capacity=40)
     rng = np.random.default_rng(0)
     stop = threading.Event()
     learner = threading.Thread(target=service.run, kwargs={"should_stop": stop.is_set, "idle_s": 0.02})
@@ -98,7 +98,8 @@ def test_the_learner_waits_for_the_minimum_size_and_the_ratio_and_goes_on_when_t
         assert metric("structrl_awac_rate_limited", reason="min_size") == 0.0
         waited = metric("structrl_awac_rate_limited_seconds_total")
         assert waited > 0.5
-        # the robot inserts 10 more: released for 10 x 8 / 16 = 5 more draws, then held again
+        # the robot inserts 10 more (the ring of 40 drops its 10 oldest): released for 10 x 8 / 16 = 5
+        # more draws, then held again
         robot.add(_transitions(rng, 10))
         _until(lambda: service.learner.critic_updates == 25)
         time.sleep(0.5)
@@ -107,8 +108,11 @@ def test_the_learner_waits_for_the_minimum_size_and_the_ratio_and_goes_on_when_t
         # the memory gauges: bytes per buffer as the buffers report them, Redis's budget
         online_bytes = metric("structrl_replay_bytes", buffer="online")
         assert online_bytes == service.online.memory().bytes_used > 0
-        assert metric("structrl_replay_capacity", buffer="online") == 1000
-        assert metric("structrl_replay_capacity_bytes", buffer="online") >= 1000 * service.online.memory().record_bytes
+        assert metric("structrl_replay_capacity", buffer="online") == 40
+        assert metric("structrl_replay_inserts", buffer="online") == 50
+        assert metric("structrl_replay_size", buffer="online") == 40
+        assert metric("structrl_replay_evicted", buffer="online") == 10  # FIFO: the oldest 10
+        assert metric("structrl_replay_capacity_bytes", buffer="online") >= 40 * service.online.memory().record_bytes
         assert metric("structrl_redis_maxmemory_bytes") > 0 and metric("structrl_redis_oom_refusals") == 0
         assert metric("structrl_replay_sample_seconds_count") == 25
     finally:
