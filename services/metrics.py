@@ -47,7 +47,7 @@ class _Recorded:
 
     def inc(self, value: float = 1.0) -> None:
         self._prom.inc(value)
-        if self._ray is not None:
+        if self._ray is not None and value > 0:  # Ray's Counter refuses 0 (a chunk that ended no episode)
             self._ray.inc(value, tags=self._tags)
 
     def set(self, value: float) -> None:

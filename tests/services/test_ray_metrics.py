@@ -135,3 +135,21 @@ def test_rollout_and_learner_series_reach_prometheus_through_rays_metrics_agent(
         except subprocess.TimeoutExpired:
             trainer.kill()
             trainer.wait(10)
+
+
+def test_a_counter_step_of_zero_is_recorded_and_not_sent_to_ray():
+    """A segment that ended no episode adds 0 successes; Ray's Counter refuses 0, so such a step
+    must not reach it (it crashed every rollout actor's collection loop)."""
+    from prometheus_client import CollectorRegistry
+    from prometheus_client import Counter as PromCounter
+    from ray.util.metrics import Counter as RayCounter
+
+    from services.metrics import _Recorded
+
+    registry = CollectorRegistry()
+    prom = PromCounter("structrl_test_zero_steps", "a test counter", ["worker"], registry=registry)
+    tags = {"worker": "w0"}
+    counter = _Recorded(prom.labels(**tags), RayCounter("structrl_test_zero_steps", tag_keys=("worker",)), tags)
+    counter.inc(0)
+    counter.inc(2)
+    assert registry.get_sample_value("structrl_test_zero_steps_total", tags) == 2
