@@ -39,7 +39,7 @@ from tyro.extras import SubcommandApp
 
 from services import awac_run, client_demo, robot_sim, stack
 from services import train as ppo_train
-from services.inference import server
+from services.inference.config import ServeConfig
 from services.plot import plot_runs
 from services.process import Stopped, stop_on_signals
 from structrl import dilution
@@ -328,9 +328,11 @@ def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
 
 
 # ---------------------------------------------------------------------------- serving and the robot side
-def run_serve(cfg: Flags[server.ServeConfig]) -> None:
+def run_serve(cfg: Flags[ServeConfig]) -> None:
     """Serve a policy over HTTP (POST /act, POST /transitions, /metrics); follows a run's weights."""
-    server.serve(cfg)
+    from services.inference.server import serve  # FastAPI and uvicorn: imported only to serve
+
+    serve(cfg)
 
 
 def run_client_demo(cfg: Flags[client_demo.ClientDemoConfig]) -> dict:

@@ -17,7 +17,6 @@ import json
 import logging
 import time
 from contextlib import asynccontextmanager
-from dataclasses import dataclass
 
 import numpy as np
 import redis
@@ -28,6 +27,7 @@ from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from services.inference.batcher import DynamicBatcher
+from services.inference.config import AppConfig
 from services.inference.engine import BatchShare, PolicyEngine
 from services.inference.follower import Health, WeightFollower
 from services.inference.ingest import TransitionSink
@@ -53,21 +53,6 @@ log = logging.getLogger("structrl.inference")
 OPEN_PATHS = frozenset(("/healthz", "/readyz"))  # reachable without the token (probes)
 ROUTES = frozenset(("/act", "/transitions", "/v1/policy", "/healthz", "/readyz", "/metrics", "/docs", "/openapi.json"))
 WEBSOCKET_SCHEMES = (b"Bearer", b"Api-Key")  # openpi's client sends "Api-Key <key>"
-
-
-@dataclass(frozen=True)
-class AppConfig:
-    max_batch_rows: int = 64  # observation rows per model call (and per /act request)
-    max_wait_ms: float = 0.0  # extra wait for a batch to fill (0: only what queued meanwhile)
-    max_body_bytes: int = 16 << 20
-    max_transitions: int = 4096  # per /transitions request
-    api_token: str | None = None  # required on every non-probe endpoint (Bearer; the websocket also takes Api-Key)
-
-    def __post_init__(self) -> None:
-        if self.max_batch_rows < 1 or self.max_wait_ms < 0 or self.max_body_bytes < 1 or self.max_transitions < 1:
-            raise ValueError("max_batch_rows, max_body_bytes, max_transitions must be >= 1 and max_wait_ms >= 0")
-        if self.api_token is not None and not self.api_token:
-            raise ValueError("api_token must be non-empty when set")
 
 
 class _Guard:
