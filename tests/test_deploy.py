@@ -207,8 +207,9 @@ def test_grafana_dashboards_use_the_provisioned_datasource_and_only_exported_met
     inference.transitions_accepted.labels("online").inc()
     inference.transitions_rejected.labels("invalid").inc()
     awac = AWACMetrics.create()
-    awac.replay_size.labels("online").set(1)
-    awac.replay_inserts.labels("online").set(1)
+    for metric in vars(awac).values():  # every labelled series as the service records it: per buffer / reason
+        if getattr(metric, "_labelnames", ()):
+            metric.labels(*("online",) * len(metric._labelnames)).set(1)
     exported = set().union(*(_exported(m.registry) for m in (rollout, inference, awac, LearnerMetrics.create())))
     dashboards = sorted((ROOT / "deploy/grafana/dashboards").glob("*.json"))
     assert {p.stem for p in dashboards} == {"inference", "replay", "awac", "ppo"}
