@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import subprocess
@@ -176,6 +177,39 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@contextlib.contextmanager
+def served(args, *extra_flags: str):
+    """`structrl serve` in its own process on a free loopback port (a private redis-server beside
+    it), pinned to core 0 with this client process on the others unless --no-pin: clients stand
+    in for robots on other machines and never take the server's CPU. Yields (url, checkpoint,
+    the server process, server cores, client cores)."""
+    from services.store import local_redis_server
+    from services.store.local_redis import free_port
+    from structrl.client import PolicyClient
+
+    cores = sorted(os.sched_getaffinity(0))
+    pin = not args.no_pin and len(cores) >= 2
+    server_cpus, client_cpus = ({cores[0]}, set(cores[1:])) if pin else (set(cores), set(cores))
+    with tempfile.TemporaryDirectory() as tmp, local_redis_server() as redis_url:
+        ckpt = args.checkpoint or _random_checkpoint(Path(tmp))
+        port = free_port()
+        server = subprocess.Popen(
+            [sys.executable, "-m", "services.cli", "serve", "--checkpoint", ckpt, "--port", str(port),
+             "--redis-url", redis_url, "--replay", "bench", "--max-wait-ms", str(args.max_wait_ms),
+             "--torch-threads", str(args.threads), "--device", args.device, "--log-level", "warning", *extra_flags],
+            env={k: v for k, v in os.environ.items() if k != "STRUCTRL_API_TOKEN"},
+            preexec_fn=lambda: os.sched_setaffinity(0, server_cpus),
+        )  # fmt: skip
+        os.sched_setaffinity(0, client_cpus)
+        try:
+            url = f"http://127.0.0.1:{port}"
+            PolicyClient(url).wait_ready(120)
+            yield url, ckpt, server, server_cpus, client_cpus
+        finally:
+            server.terminate()
+            server.wait(20)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--checkpoint")
@@ -192,51 +226,26 @@ def main() -> None:
         import torch
 
         args.device = "cuda" if torch.cuda.is_available() else "cpu"
-    # Clients stand in for robots on other machines: by default the server gets core 0 and the
-    # clients (every measurement's) the other cores, so a client never takes the server's CPU.
-    cores = sorted(os.sched_getaffinity(0))
-    pin = not args.no_pin and len(cores) >= 2
-    server_cpus, client_cpus = ({cores[0]}, set(cores[1:])) if pin else (set(cores), set(cores))
-
-    from services.store import local_redis_server
-    from services.store.local_redis import free_port
     from structrl.client import PolicyClient
 
-    with tempfile.TemporaryDirectory() as tmp, local_redis_server() as redis_url:
-        ckpt = args.checkpoint or _random_checkpoint(Path(tmp))
-        port = free_port()
-        server = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "serve", "--checkpoint", ckpt, "--port", str(port),
-             "--redis-url", redis_url, "--replay", "bench", "--max-wait-ms", str(args.max_wait_ms),
-             "--torch-threads", str(args.threads), "--gil-switch-ms", str(args.gil_switch_ms),
-             "--device", args.device, "--log-level", "warning"],
-            env={k: v for k, v in os.environ.items() if k != "STRUCTRL_API_TOKEN"},
-            preexec_fn=lambda: os.sched_setaffinity(0, server_cpus),
-        )  # fmt: skip
-        os.sched_setaffinity(0, client_cpus)
-        try:
-            url = f"http://127.0.0.1:{port}"
-            PolicyClient(url).wait_ready(120)
-            info = PolicyClient(url).policy()
-            result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
-                            "gil_switch_ms": args.gil_switch_ms, "device": args.device,
-                            "server_cpus": sorted(server_cpus), "client_cpus": sorted(client_cpus)}  # fmt: skip
-            result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads, device=args.device)
-            # the floor under the 32-client latency: one forward of a full batch, with no server
-            result[f"model_forward_batch{args.clients}_p50_ms"] = model_forward_ms(
-                ckpt, max(20, args.requests // 8), args.threads, requests=args.clients, device=args.device
-            )
-            for wire in ("json", "msgpack"):
-                result[f"batch1_{wire}"] = serial(url, info["obs_dim"], args.requests, wire)
-            per = max(8, 4 * args.requests // args.clients)
-            for name, conns, n in (("serial_load", 1, args.requests), ("concurrent", args.clients, per)):
-                cpu0 = _cpu_s(server.pid)
-                result[name] = load(url, info["obs_dim"], conns, n)
-                result[name]["server_cpu_ms_per_request"] = 1e3 * (_cpu_s(server.pid) - cpu0) / (conns * n)
-            result["ingest"] = ingest(url, info, batches=20, batch=512)
-        finally:
-            server.terminate()
-            server.wait(20)
+    with served(args, "--gil-switch-ms", str(args.gil_switch_ms)) as (url, ckpt, server, server_cpus, client_cpus):
+        info = PolicyClient(url).policy()
+        result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
+                        "gil_switch_ms": args.gil_switch_ms, "device": args.device,
+                        "server_cpus": sorted(server_cpus), "client_cpus": sorted(client_cpus)}  # fmt: skip
+        result["model_forward_p50_ms"] = model_forward_ms(ckpt, args.requests, args.threads, device=args.device)
+        # the floor under the 32-client latency: one forward of a full batch, with no server
+        result[f"model_forward_batch{args.clients}_p50_ms"] = model_forward_ms(
+            ckpt, max(20, args.requests // 8), args.threads, requests=args.clients, device=args.device
+        )
+        for wire in ("json", "msgpack"):
+            result[f"batch1_{wire}"] = serial(url, info["obs_dim"], args.requests, wire)
+        per = max(8, 4 * args.requests // args.clients)
+        for name, conns, n in (("serial_load", 1, args.requests), ("concurrent", args.clients, per)):
+            cpu0 = _cpu_s(server.pid)
+            result[name] = load(url, info["obs_dim"], conns, n)
+            result[name]["server_cpu_ms_per_request"] = 1e3 * (_cpu_s(server.pid) - cpu0) / (conns * n)
+        result["ingest"] = ingest(url, info, batches=20, batch=512)
     b1, one, cc = result["batch1_msgpack"], result["serial_load"], result["concurrent"]
     result["concurrency_speedup"] = cc["requests_per_s"] / one["requests_per_s"]
     result["concurrency_p99_ratio"] = cc["p99_ms"] / one["p99_ms"]

@@ -21,15 +21,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from serve_latency import _cpu_s, _pct, _random_checkpoint, load
+from serve_latency import _cpu_s, _pct, load, served
 
 
 def serial_pair(url: str, obs_dim: int, n: int, blocks: int = 8) -> dict:
@@ -108,43 +104,20 @@ def main() -> None:
     ap.add_argument("--no-pin", action="store_true", help="let server and clients share every core")
     ap.add_argument("--out")
     args = ap.parse_args()
-    # Clients stand in for robots on other machines: the server gets core 0, the clients the others.
-    cores = sorted(os.sched_getaffinity(0))
-    pin = not args.no_pin and len(cores) >= 2
-    server_cpus, client_cpus = ({cores[0]}, set(cores[1:])) if pin else (set(cores), set(cores))
-
-    from services.store import local_redis_server
-    from services.store.local_redis import free_port
     from structrl.client import PolicyClient
 
-    with tempfile.TemporaryDirectory() as tmp, local_redis_server() as redis_url:
-        ckpt = args.checkpoint or _random_checkpoint(Path(tmp))
-        port = free_port()
-        server = subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "serve", "--checkpoint", ckpt, "--port", str(port),
-             "--redis-url", redis_url, "--replay", "bench", "--max-wait-ms", str(args.max_wait_ms),
-             "--torch-threads", str(args.threads), "--device", args.device, "--log-level", "warning"],
-            env={k: v for k, v in os.environ.items() if k != "STRUCTRL_API_TOKEN"},
-            preexec_fn=lambda: os.sched_setaffinity(0, server_cpus),
-        )  # fmt: skip
-        os.sched_setaffinity(0, client_cpus)
-        try:
-            url = f"http://127.0.0.1:{port}"
-            PolicyClient(url).wait_ready(120)
-            obs_dim = PolicyClient(url).policy()["obs_dim"]
-            result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
-                            "device": args.device, "server_cpus": sorted(server_cpus),
-                            "client_cpus": sorted(client_cpus)}  # fmt: skip
-            result["batch1"] = serial_pair(url, obs_dim, args.requests)
-            result["raw_http_1"] = load(url, obs_dim, 1, args.requests)
-            per = max(8, 4 * args.requests // args.clients)
-            for name, conns, n in (("raw_ws_1", 1, args.requests), ("raw_ws_concurrent", args.clients, per)):
-                cpu0 = _cpu_s(server.pid)
-                result[name] = ws_load(url, obs_dim, conns, n)
-                result[name]["server_cpu_ms_per_request"] = 1e3 * (_cpu_s(server.pid) - cpu0) / (conns * n)
-        finally:
-            server.terminate()
-            server.wait(20)
+    with served(args) as (url, ckpt, server, server_cpus, client_cpus):
+        obs_dim = PolicyClient(url).policy()["obs_dim"]
+        result: dict = {"checkpoint": ckpt, "max_wait_ms": args.max_wait_ms, "server_threads": args.threads,
+                        "device": args.device, "server_cpus": sorted(server_cpus),
+                        "client_cpus": sorted(client_cpus)}  # fmt: skip
+        result["batch1"] = serial_pair(url, obs_dim, args.requests)
+        result["raw_http_1"] = load(url, obs_dim, 1, args.requests)
+        per = max(8, 4 * args.requests // args.clients)
+        for name, conns, n in (("raw_ws_1", 1, args.requests), ("raw_ws_concurrent", args.clients, per)):
+            cpu0 = _cpu_s(server.pid)
+            result[name] = ws_load(url, obs_dim, conns, n)
+            result[name]["server_cpu_ms_per_request"] = 1e3 * (_cpu_s(server.pid) - cpu0) / (conns * n)
     b1, one, many = result["batch1"], result["raw_ws_1"], result["raw_ws_concurrent"]
     result["ws_minus_http_p50_ms"] = b1["websocket"]["p50_ms"] - b1["http"]["p50_ms"]
     result["raw_ws_minus_http_p50_ms"] = one["p50_ms"] - result["raw_http_1"]["p50_ms"]
