@@ -210,17 +210,22 @@ def served(args, *extra_flags: str):
             server.wait(20)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
+def server_args(ap: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """The flags `served` reads, shared by the serving benches (--device is each bench's own)."""
     ap.add_argument("--checkpoint")
     ap.add_argument("--requests", type=int, default=400)
     ap.add_argument("--clients", type=int, default=32)
     ap.add_argument("--max-wait-ms", type=float, default=0.0)
     ap.add_argument("--threads", type=int, default=1, help="the server's torch threads")
-    ap.add_argument("--gil-switch-ms", type=float, default=0.5, help="the server's GIL switch interval")
-    ap.add_argument("--device", default="auto", help="server and in-process model: auto (cuda if present), cpu, cuda")
     ap.add_argument("--no-pin", action="store_true", help="let server and clients share every core")
     ap.add_argument("--out")
+    return ap
+
+
+def main() -> None:
+    ap = server_args(argparse.ArgumentParser())
+    ap.add_argument("--gil-switch-ms", type=float, default=0.5, help="the server's GIL switch interval")
+    ap.add_argument("--device", default="auto", help="server and in-process model: auto (cuda if present), cpu, cuda")
     args = ap.parse_args()
     if args.device == "auto":
         import torch

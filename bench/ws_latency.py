@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from serve_latency import _cpu_s, _pct, load, served
+from serve_latency import _cpu_s, _pct, load, served, server_args
 
 
 def serial_pair(url: str, obs_dim: int, n: int, blocks: int = 8) -> dict:
@@ -94,15 +94,8 @@ def ws_load(url: str, obs_dim: int, connections: int, per_connection: int) -> di
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--checkpoint")
-    ap.add_argument("--requests", type=int, default=400)
-    ap.add_argument("--clients", type=int, default=32)
-    ap.add_argument("--max-wait-ms", type=float, default=0.0)
-    ap.add_argument("--threads", type=int, default=1, help="the server's torch threads")
+    ap = server_args(argparse.ArgumentParser())
     ap.add_argument("--device", default="cpu")
-    ap.add_argument("--no-pin", action="store_true", help="let server and clients share every core")
-    ap.add_argument("--out")
     args = ap.parse_args()
     from structrl.client import PolicyClient
 
