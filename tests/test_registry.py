@@ -87,12 +87,12 @@ def test_an_unknown_family_is_refused_in_one_line_naming_the_known_ones(tmp_path
     path = save_checkpoint(tmp_path / "ckpt", model=build_model("transformer_flow", CONFIG), policy=POLICY,
                            stats=_stats(), step=0)  # fmt: skip
     config = json.loads((path / "config.json").read_text())
-    (path / "config.json").write_text(json.dumps({**config, "family": "pi0"}))
-    with pytest.raises(ValueError, match=r"unknown model family 'pi0'.*known: transformer_flow") as err:
+    (path / "config.json").write_text(json.dumps({**config, "family": "gr00t"}))
+    with pytest.raises(ValueError, match=r"unknown model family 'gr00t'.*known: transformer_flow") as err:
         load_checkpoint(path)
     assert isinstance(err.value, CheckpointError) and "\n" not in str(err.value)
-    with pytest.raises(ValueError, match="unknown model family 'pi0'"):
-        build_model("pi0", CONFIG)
+    with pytest.raises(ValueError, match="unknown model family 'gr00t'"):
+        build_model("gr00t", CONFIG)
 
     class Unregistered(TransformerFlow):
         pass

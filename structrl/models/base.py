@@ -2,7 +2,8 @@
 
 A model exposes
 - `encode(obs) -> ctx`: observation features, computed once per chunk and reused by every
-  denoising step (for a VLA, the VLM prefix / KV cache);
+  denoising step: a tensor [B, K, context_dim] for the small decoder, or for a VLA an object
+  holding the VLM prefix's KV cache (`Context`: what samplers read of it is its batch);
 - `velocity(x_t [B,C,D], t [B] or 0-d, ctx) -> (v [B,C,D], h [B,C,d_h])`: the velocity and the
   decoder's hidden per chunk position (h feeds the structured-noise head); samplers pass one
   0-d time for the whole batch (an adapter that needs rows can `t.expand(B)`), training passes
@@ -17,8 +18,9 @@ A model exposes
 from __future__ import annotations
 
 import abc
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol, TypeAlias
 
 import torch
 from torch import nn
@@ -26,24 +28,50 @@ from torch import nn
 from structrl.envs.groups import ActionGroups
 
 
+class BatchContext(Protocol):
+    """A context that is not one tensor (e.g. a VLA's prefix KV cache). Samplers read only its
+    batch: `shape[0]` (the batch size), `device`, rows `ctx[rows]`, `repeat_interleave(n, dim=0)`."""
+
+    @property
+    def shape(self) -> torch.Size: ...
+
+    @property
+    def device(self) -> torch.device: ...
+
+    def __getitem__(self, rows: Any) -> BatchContext: ...
+
+    def repeat_interleave(self, repeats: int, dim: int = 0) -> BatchContext: ...
+
+
+Context: TypeAlias = torch.Tensor | BatchContext
+
+
 @dataclass
 class Observation:
-    """A batch of observations: normalised state [B, S] and/or RGB images [B, H, W, 3] uint8."""
+    """A batch of observations: normalised state [B, S] and/or RGB images [B, H, W, 3] uint8;
+    a VLA reads named cameras (`images`, each [B, H, W, 3] uint8) and a task instruction
+    (`prompt`: one string for the batch or one per row)."""
 
     state: torch.Tensor | None = None
     rgb: torch.Tensor | None = None
+    images: dict[str, torch.Tensor] | None = None
+    prompt: str | Sequence[str] | None = None
 
     @property
     def batch_size(self) -> int:
         x = self.state if self.state is not None else self.rgb
+        if x is None and self.images:
+            x = next(iter(self.images.values()))
         if x is None:
-            raise ValueError("an observation needs a state or an rgb tensor")
+            raise ValueError("an observation needs a state, an rgb or an images tensor")
         return x.shape[0]
 
     def to(self, device: torch.device | str) -> Observation:
         return Observation(
             state=None if self.state is None else self.state.to(device),
             rgb=None if self.rgb is None else self.rgb.to(device),
+            images=None if self.images is None else {k: v.to(device) for k, v in self.images.items()},
+            prompt=self.prompt,
         )
 
 
@@ -59,14 +87,15 @@ class FlowModel(nn.Module, abc.ABC):
     config: Any
 
     @abc.abstractmethod
-    def encode(self, obs: Observation) -> torch.Tensor:
-        """Context tokens [B, K, context_dim] for the observation."""
+    def encode(self, obs: Observation) -> Context:
+        """The observation's context: tokens [B, K, context_dim], or a `BatchContext`."""
 
     @abc.abstractmethod
-    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: Context) -> tuple[torch.Tensor, torch.Tensor]:
         """(v [B,C,D], h [B,C,hidden_dim]) at noised chunk x_t and flow time t: [B] per row, or
         0-d for one time shared by the batch."""
 
-    def pooled(self, ctx: torch.Tensor) -> torch.Tensor:
-        """A single feature vector [B, context_dim] per observation (value heads read this)."""
+    def pooled(self, ctx: Context) -> torch.Tensor:
+        """A single feature vector [B, context_dim] per observation (value heads read this); this
+        default is for token contexts, a family with another context overrides it."""
         return ctx.mean(dim=1)

@@ -8,9 +8,11 @@ the inference server and the learners) builds it here, from a family name and a 
 A checkpoint records its model's family beside the config (`family_of(model)`); one without a
 family field was written by the small decoder and is read as `DEFAULT_FAMILY`.
 
-A new family (e.g. pi0) is its module plus one entry, registered where the module is imported:
+The built-in families are the small decoder and the flow VLAs pi0 and pi0.5
+(`structrl.models.vla`, one config class, one model class each). A new family (e.g. GR00T) is its
+module plus one entry, registered where the module is imported:
 
-    FAMILIES.register("pi0", ModelFamily(config=Pi0Config, model=Pi0Flow))
+    FAMILIES.register("gr00t", ModelFamily(config=Gr00tConfig, model=Gr00tFlow))
 
 Its config is a frozen dataclass built as `Config(**config_dict)` with `to_dict()` giving that
 dict back; its model class takes the config as its one argument and implements `FlowModel`.
@@ -23,6 +25,7 @@ from typing import Any
 
 from structrl.models.base import FlowModel
 from structrl.models.state_flow import FlowModelConfig, TransformerFlow
+from structrl.models.vla import Pi0Config, Pi0Flow, Pi05Flow
 from structrl.registry import Registry
 
 
@@ -36,7 +39,11 @@ DEFAULT_FAMILY = "transformer_flow"
 
 FAMILIES: Registry[ModelFamily] = Registry(
     "model family",
-    {"transformer_flow": ModelFamily(config=FlowModelConfig, model=TransformerFlow)},
+    {
+        "transformer_flow": ModelFamily(config=FlowModelConfig, model=TransformerFlow),
+        "pi0": ModelFamily(config=Pi0Config, model=Pi0Flow),
+        "pi05": ModelFamily(config=Pi0Config, model=Pi05Flow),
+    },
 )
 
 
