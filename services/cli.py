@@ -4,7 +4,7 @@ Every subcommand is a function below whose one argument, a frozen config datacla
 flags; tyro builds each subcommand's parser and help from it:
 
   demos, sft, eval, dilution     demonstrations, few-shot SFT, evaluation, the dilution study
-  train, plot, quickstart        PPO fine-tuning with Ray and Redis, learning curves, all of these in a row
+  train, sweep, plot, quickstart PPO fine-tuning with Ray and Redis, grids of runs, learning curves, all in a row
   serve, client-demo, robot-sim  the inference server, and two clients that drive episodes through it
   awac                           the off-policy AWAC learner on a robot's transitions
   stack up|down|status|restart   redis, the AWAC learner, the inference server and Prometheus as native processes
@@ -37,7 +37,7 @@ import tyro
 from tqdm import tqdm
 from tyro.extras import SubcommandApp
 
-from services import awac_run, client_demo, robot_sim, stack
+from services import awac_run, client_demo, robot_sim, stack, sweep
 from services import train as ppo_train
 from services.inference.config import ServeConfig
 from services.plot import plot_runs
@@ -261,6 +261,25 @@ def run_plot(cfg: Flags[PlotConfig]) -> dict:
     return summary
 
 
+@dataclass(frozen=True)
+class SweepConfig:
+    """A sweep spec (YAML; see services/sweep.py) and whether to run it or only report on it."""
+
+    spec: str
+    report_only: bool = False  # print and write the report of the finished runs; start nothing
+    dry_run: bool = False  # print the train commands of the unfinished runs; start nothing
+
+
+def run_sweep(cfg: Flags[SweepConfig]) -> dict:
+    """Run a grid of PPO runs (methods x settings x seeds) one after another, each followed by a
+    held-out evaluation; resumable (finished runs are skipped); then report every arm."""
+    spec = sweep.load_spec(cfg.spec)
+    out = {} if cfg.report_only else sweep.run_sweep(spec, dry_run=cfg.dry_run)
+    if not cfg.dry_run:
+        out["report"] = sweep.report(spec)
+    return out
+
+
 # ---------------------------------------------------------------------------- quickstart
 @dataclass(frozen=True)
 class QuickstartConfig:
@@ -389,7 +408,7 @@ def app() -> SubcommandApp:
         stack_app.command(fn, name=name)
     root = SubcommandApp()
     for name, fn in (("demos", run_demos), ("sft", run_sft), ("eval", run_eval), ("dilution", run_dilution),
-                     ("train", run_train), ("plot", run_plot), ("quickstart", run_quickstart),
+                     ("train", run_train), ("sweep", run_sweep), ("plot", run_plot), ("quickstart", run_quickstart),
                      ("serve", run_serve), ("client-demo", run_client_demo), ("robot-sim", run_robot_sim),
                      ("awac", run_awac)):  # fmt: skip
         root.command(fn, name=name)

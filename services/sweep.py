@@ -1,0 +1,298 @@
+"""`structrl sweep SPEC`: a grid of PPO runs (methods x settings x seeds), one after another,
+each followed by a held-out evaluation, resumable, with every run's small files collected for
+committing.
+
+A spec is a YAML (or JSON) file:
+
+    name: pushcube-tuning                  # the experiment; default out_dir / data_dir derive from it
+    checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
+    train: {total_env_steps: 50000, eval_every: 3, eval_episodes: 20}   # flags every run gets
+    heldout: {episodes: 50, seed: 300000}  # `structrl eval` of each run's final checkpoint; null: none
+    seeds: [0]
+    grid:                                  # the cartesian product of these lists ...
+      method: [gaussian, structrl]
+      sigma: [0.05, 0.1, 0.2]
+      ppo.actor_lr: [5.0e-6, 2.0e-5, 1.0e-4]
+    arms:                                  # ... and/or explicit arms (own seeds, label, checkpoint)
+      - {method: flow_sde, label: flow_sde, seeds: [0, 1, 2]}
+
+Keys other than method / label / seeds / checkpoint are `structrl train` flags written with
+dots and underscores (`ppo.actor_lr` is `--ppo.actor-lr`). A run's id is its arm's label (by
+default the method and each setting, e.g. `structrl-sigma0.1-actor_lr2e-05`) and `-s<seed>`.
+Runs go seed by seed (every arm's seed 0 first), so a sweep cut short still compares arms on
+equal seeds. A run counts as finished once `<data_dir>/<run_id>/heldout.json` (or, without a
+held-out evaluation, `summary.json`) exists; an unfinished run is started again with the same
+command, which resumes it from its last checkpoint. After each run its config, evaluations,
+history, summary and held-out report are copied to `<data_dir>/<run_id>/` (checkpoints stay in
+`<out_dir>`), so that a finished run can be committed before the next one starts.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from services.process import Stopped
+
+ARM_KEYS = ("method", "label", "seeds", "checkpoint")
+SPEC_KEYS = ("name", "checkpoint", "out_dir", "data_dir", "train", "heldout", "seeds", "grid", "arms")
+RUN_FILES = ("config.json", "evals.jsonl", "history.jsonl", "summary.json")
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One setting of the sweep: a method, its train flags, its seeds and its label."""
+
+    method: str
+    flags: tuple[tuple[str, Any], ...]
+    seeds: tuple[int, ...]
+    label: str
+    checkpoint: str
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    name: str
+    arms: tuple[Arm, ...]
+    out_dir: Path
+    data_dir: Path
+    train: tuple[tuple[str, Any], ...] = ()
+    heldout: dict | None = None
+    spec_text: str = field(default="", repr=False)
+
+    def runs(self) -> list[tuple[Arm, int]]:
+        """(arm, seed) in execution order: seed by seed, arms in spec order."""
+        seeds = sorted({s for a in self.arms for s in a.seeds})
+        return [(a, s) for s in seeds for a in self.arms if s in a.seeds]
+
+
+def run_id(arm: Arm, seed: int) -> str:
+    return f"{arm.label}-s{seed}"
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _label(method: str, flags: dict) -> str:
+    return "-".join([method, *(f"{k.rsplit('.', 1)[-1]}{_fmt(v)}" for k, v in flags.items())])
+
+
+def flag_args(flags: tuple[tuple[str, Any], ...] | dict) -> list[str]:
+    """`structrl train` arguments for {dotted_key: value}: `--ppo.actor-lr 2e-05`, `--flag` /
+    `--no-flag` for booleans (tyro's spelling), `None` for None."""
+    out: list[str] = []
+    for key, value in dict(flags).items():
+        flag = "--" + key.replace("_", "-")
+        if isinstance(value, bool):
+            parent, _, leaf = flag[2:].rpartition(".")
+            out.append(flag if value else "--" + (f"{parent}." if parent else "") + "no-" + leaf)
+        else:
+            out += [flag, "None" if value is None else _fmt(value)]
+    return out
+
+
+def load_spec(path: str | Path) -> SweepSpec:
+    """Read and check a sweep spec; ValueError naming the key for anything malformed."""
+    path = Path(path)
+    text = path.read_text()
+    raw = yaml.safe_load(text)
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: a sweep spec is a mapping")
+    unknown = sorted(set(raw) - set(SPEC_KEYS))
+    if unknown:
+        raise ValueError(f"{path}: unknown key(s) {unknown}; known: {list(SPEC_KEYS)}")
+    name = raw.get("name") or path.stem
+    checkpoint = raw.get("checkpoint")
+    train = raw.get("train") or {}
+    if not isinstance(train, dict) or any(k in ARM_KEYS or k in ("seed", "run_id", "out_dir") for k in train):
+        raise ValueError(f"{path}: train must map train flags (not {list(ARM_KEYS)}, seed, run_id, out_dir)")
+    heldout = raw.get("heldout", {"episodes": 50, "seed": 300_000})
+    if heldout is not None and (not isinstance(heldout, dict) or set(heldout) - {"episodes", "seed"}):
+        raise ValueError(f"{path}: heldout must be null or {{episodes: N, seed: S}}")
+    default_seeds = tuple(int(s) for s in raw.get("seeds", [0]))
+    arms: list[Arm] = []
+    grid = raw.get("grid") or {}
+    if grid:
+        if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
+            raise ValueError(f"{path}: grid maps each key to a non-empty list of values")
+        if "method" not in grid:
+            raise ValueError(f"{path}: grid needs a method list")
+        keys = list(grid)
+        for values in itertools.product(*(grid[k] for k in keys)):
+            arms.append(_arm(dict(zip(keys, values, strict=True)), default_seeds, checkpoint, path))
+    for i, a in enumerate(raw.get("arms") or []):
+        if not isinstance(a, dict) or "method" not in a:
+            raise ValueError(f"{path}: arms[{i}] needs a method")
+        arms.append(_arm(a, default_seeds, checkpoint, path))
+    if not arms:
+        raise ValueError(f"{path}: no runs: give a grid or arms")
+    labels = [a.label for a in arms]
+    dup = sorted({x for x in labels if labels.count(x) > 1})
+    if dup:
+        raise ValueError(f"{path}: two arms share the label(s) {dup}")
+    return SweepSpec(
+        name=name,
+        arms=tuple(arms),
+        out_dir=Path(raw.get("out_dir") or f"runs/sweeps/{name}"),
+        data_dir=Path(raw.get("data_dir") or f"docs/data/{name}"),
+        train=tuple(train.items()),
+        heldout=heldout,
+        spec_text=text,
+    )
+
+
+def _arm(entry: dict, default_seeds: tuple[int, ...], checkpoint: str | None, path: Path) -> Arm:
+    flags = {k: v for k, v in entry.items() if k not in ARM_KEYS}
+    ckpt = entry.get("checkpoint", checkpoint)
+    if not ckpt:
+        raise ValueError(f"{path}: no checkpoint for method {entry['method']!r} (spec or arm key checkpoint)")
+    seeds = tuple(int(s) for s in entry.get("seeds", default_seeds))
+    return Arm(method=str(entry["method"]), flags=tuple(flags.items()), seeds=seeds,
+               label=str(entry.get("label") or _label(str(entry["method"]), flags)), checkpoint=str(ckpt))  # fmt: skip
+
+
+def finished(spec: SweepSpec, arm: Arm, seed: int) -> bool:
+    d = spec.data_dir / run_id(arm, seed)
+    return (d / ("heldout.json" if spec.heldout else "summary.json")).exists()
+
+
+def train_command(spec: SweepSpec, arm: Arm, seed: int) -> list[str]:
+    return [sys.executable, "-m", "services.cli", "train", "--checkpoint", arm.checkpoint, "--method", arm.method,
+            "--seed", str(seed), "--run-id", run_id(arm, seed), "--out-dir", str(spec.out_dir),
+            *flag_args(spec.train), *flag_args(arm.flags)]  # fmt: skip
+
+
+def heldout_command(spec: SweepSpec, run_dir: Path) -> list[str]:
+    summary = json.loads((run_dir / "summary.json").read_text())
+    h = spec.heldout or {}
+    return [sys.executable, "-m", "services.cli", "eval", "--checkpoint", summary["checkpoint"],
+            "--episodes", str(h.get("episodes", 50)), "--seed", str(h.get("seed", 300_000)),
+            "--out", str(run_dir / "heldout.json")]  # fmt: skip
+
+
+def _run_child(cmd: list[str]) -> None:
+    """Run a `structrl` command to its end. A stop signal to the sweep is passed on to the child
+    (started in a session of its own, so a terminal's Ctrl-C reaches it once, through us), which
+    then stops as its command does; the sweep waits for it and stops too."""
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    try:
+        rc = proc.wait()
+    except Stopped as e:
+        proc.send_signal(signal.SIGTERM if e.signum == signal.SIGTERM else signal.SIGINT)
+        proc.wait()
+        raise
+    if rc != 0:
+        raise RuntimeError(f"exit status {rc}: {' '.join(cmd)}")
+
+
+def collect(spec: SweepSpec, run_dir: Path) -> Path:
+    """Copy a run's small files (no checkpoints, no TensorBoard) to the data dir, atomically per file."""
+    dest = spec.data_dir / run_dir.name
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in (*RUN_FILES, "heldout.json"):
+        src = run_dir / name
+        if src.exists():
+            tmp = dest / f".{name}.tmp"
+            shutil.copyfile(src, tmp)
+            os.replace(tmp, dest / name)
+    return dest
+
+
+def run_sweep(spec: SweepSpec, *, dry_run: bool = False) -> dict:
+    """Every unfinished run of the spec, one after another; returns what ran and what was skipped."""
+    spec.data_dir.mkdir(parents=True, exist_ok=True)
+    (spec.data_dir / "sweep.yaml").write_text(spec.spec_text)
+    done, ran = [], []
+    plan = spec.runs()
+    for i, (arm, seed) in enumerate(plan, 1):
+        rid = run_id(arm, seed)
+        if finished(spec, arm, seed):
+            done.append(rid)
+            continue
+        print(f"== sweep {spec.name}: run {i}/{len(plan)} {rid}", flush=True)
+        cmd = train_command(spec, arm, seed)
+        if dry_run:
+            print(" ".join(cmd))
+            continue
+        run_dir = spec.out_dir / rid
+        summary = run_dir / "summary.json"
+        status = json.loads(summary.read_text()).get("status") if summary.exists() else None
+        if status != "finished":
+            _run_child(cmd)
+        if spec.heldout:
+            _run_child(heldout_command(spec, run_dir))
+        collect(spec, run_dir)
+        ran.append(rid)
+    print(f"sweep {spec.name}: {len(ran)} run(s) done now, {len(done)} finished before; data in {spec.data_dir}")
+    return {"ran": ran, "skipped": done, "data_dir": str(spec.data_dir)}
+
+
+def _evals(run_dir: Path) -> list[dict]:
+    """A run's evaluations by env steps, one per weight version (the last one kept)."""
+    rows = [json.loads(x) for x in (run_dir / "evals.jsonl").read_text().splitlines() if x.strip()]
+    by_version = {r["version"]: r for r in rows}
+    return sorted(by_version.values(), key=lambda r: r["env_steps"])
+
+
+def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5, 0.8)) -> dict | None:
+    """An arm's measures over its finished seeds: training-time curve ends, held-out success with
+    its bootstrap interval over seeds, env steps to each threshold (mean and interval over the
+    seeds that reached it), the noise scale at the end. None when no seed has finished."""
+    from structrl.stats import bootstrap_ci, steps_to_threshold_ci
+
+    runs = [data_dir / run_id(arm, s) for s in arm.seeds]
+    runs = [d for d in runs if (d / "summary.json").exists() and (d / "evals.jsonl").exists()]
+    if not runs:
+        return None
+    curves = [_evals(d) for d in runs]
+    xy = [([e["env_steps"] for e in c], [e["success_at_end"] for e in c]) for c in curves]
+    out: dict[str, Any] = {"label": arm.label, "method": arm.method, "flags": dict(arm.flags), "seeds": len(runs),
+                           "env_steps": max(c[-1]["env_steps"] for c in curves),
+                           "initial": float(sum(c[0]["success_at_end"] for c in curves) / len(curves)),
+                           "final": [c[-1]["success_at_end"] for c in curves],
+                           "best": [max(e["success_at_end"] for e in c) for c in curves]}  # fmt: skip
+    for thr in thresholds:
+        out[f"steps_to_{thr:g}"] = steps_to_threshold_ci(xy, thr)
+    held = [json.loads((d / "heldout.json").read_text()) for d in runs if (d / "heldout.json").exists()]
+    if held:
+        vals = [h["success_at_end"] for h in held]
+        out["heldout"] = {"values": vals, "mean": float(sum(vals) / len(vals)), "ci": bootstrap_ci(vals),
+                          "episodes": len(held[0]["episodes"])}  # fmt: skip
+    sig = []
+    for d in runs:
+        lines = (d / "history.jsonl").read_text().splitlines() if (d / "history.jsonl").exists() else []
+        if lines:
+            last = json.loads(lines[-1])
+            sig.append({k: last[k] for k in ("sigma_pos", "sigma_rot", "sigma_grip", "sigma_mean") if k in last})
+    out["sigma_end"] = sig
+    return out
+
+
+def report(spec: SweepSpec) -> dict:
+    """Every arm's measures (see `arm_report`), printed as a table and written to
+    `<data_dir>/report.json`."""
+    arms = [r for a in spec.arms if (r := arm_report(spec.data_dir, a)) is not None]
+    print(f"{'arm':44s} seeds  final (train evals)  held-out mean [95% CI]   to 50%          to 80%")
+    for r in arms:
+        fin = sum(r["final"]) / len(r["final"])
+        h = r.get("heldout")
+        held = f"{h['mean']:.3f} [{h['ci'][0]:.3f}, {h['ci'][1]:.3f}]" if h else "-"
+        cols = []
+        for thr in ("0.5", "0.8"):
+            s = r[f"steps_to_{thr}"]
+            cols.append(f"{s['reached']}/{s['runs']} {s['mean'] / 1000:.0f}k" if s["mean"] is not None else
+                        f"{s['reached']}/{s['runs']}")  # fmt: skip
+        print(f"{r['label']:44s} {r['seeds']:5d}  {fin:19.3f}  {held:24s} {cols[0]:15s} {cols[1]}")
+    (spec.data_dir / "report.json").write_text(json.dumps({"name": spec.name, "arms": arms}, indent=1))
+    return {"name": spec.name, "arms": arms}

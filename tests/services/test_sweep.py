@@ -1,0 +1,107 @@
+"""`structrl sweep`: the spec's checks, the run order, and a real sweep (local Ray, a local
+redis-server, ManiSkill) that resumes by skipping what finished."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from services.sweep import flag_args, load_spec, run_id
+
+
+def _write(tmp_path: Path, spec: dict) -> Path:
+    p = tmp_path / "spec.yaml"
+    p.write_text(yaml.safe_dump(spec, sort_keys=False))
+    return p
+
+
+def test_a_grid_expands_to_labelled_arms_run_seed_by_seed(tmp_path):
+    spec = load_spec(_write(tmp_path, {
+        "name": "g", "checkpoint": "ck", "seeds": [0, 1],
+        "grid": {"sigma": [0.1, 0.2], "method": ["gaussian", "structrl"]},
+        "arms": [{"method": "flow_sde", "label": "sde", "seeds": [1, 2], "checkpoint": "other"}],
+    }))  # fmt: skip
+    assert [a.label for a in spec.arms] == ["gaussian-sigma0.1", "structrl-sigma0.1", "gaussian-sigma0.2",
+                                            "structrl-sigma0.2", "sde"]  # fmt: skip
+    order = [run_id(a, s) for a, s in spec.runs()]
+    assert order[:5] == [f"{a.label}-s0" for a in spec.arms[:4]] + ["gaussian-sigma0.1-s1"]
+    assert order[-2:] == ["sde-s1", "sde-s2"] and len(order) == 4 * 2 + 2
+    assert spec.arms[-1].checkpoint == "other" and spec.arms[0].checkpoint == "ck"
+    assert spec.data_dir == Path("docs/data/g") and spec.out_dir == Path("runs/sweeps/g")
+
+
+def test_train_flags_are_spelled_as_tyro_reads_them():
+    flags = {"ppo.actor_lr": 2e-5, "sigma": None, "tensorboard": False, "ppo.use_regularizer": False, "eval_every": 3}
+    expected = ["--ppo.actor-lr", "2e-05", "--sigma", "None", "--no-tensorboard", "--ppo.no-use-regularizer",
+                "--eval-every", "3"]  # fmt: skip
+    assert flag_args(flags) == expected
+
+
+@pytest.mark.parametrize(
+    ("spec", "match"),
+    [
+        ({"checkpoint": "c", "grid": {"method": ["gaussian"]}, "budget": 1}, "unknown key"),
+        ({"checkpoint": "c", "grid": {"sigma": [0.1]}}, "grid needs a method"),
+        ({"checkpoint": "c", "grid": {"method": []}}, "non-empty list"),
+        ({"grid": {"method": ["gaussian"]}}, "no checkpoint"),
+        ({"checkpoint": "c"}, "no runs"),
+        ({"checkpoint": "c", "arms": [{"method": "gaussian"}, {"method": "gaussian"}]}, "share the label"),
+        ({"checkpoint": "c", "arms": [{"sigma": 0.1}]}, r"arms\[0\] needs a method"),
+        ({"checkpoint": "c", "train": {"seed": 3}, "grid": {"method": ["gaussian"]}}, "train must map"),
+        ({"checkpoint": "c", "heldout": {"episodes": 5, "n": 1}, "grid": {"method": ["gaussian"]}}, "heldout"),
+    ],
+)
+def test_a_malformed_spec_is_refused_naming_what_is_wrong(tmp_path, spec, match):
+    with pytest.raises(ValueError, match=match):
+        load_spec(_write(tmp_path, spec))
+
+
+def _sweep(spec_path: Path, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    env.pop("REDIS_URL", None), env.pop("RAY_ADDRESS", None)
+    return subprocess.run([sys.executable, "-m", "services.cli", "sweep", "--spec", str(spec_path)], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=600, check=False)  # fmt: skip
+
+
+def test_a_sweep_runs_trains_and_evaluates_then_skips_what_finished(tmp_path, sft_checkpoint):
+    spec = {"name": "tiny", "checkpoint": sft_checkpoint, "out_dir": str(tmp_path / "runs"),
+            "data_dir": str(tmp_path / "data"), "heldout": {"episodes": 2, "seed": 500},
+            "train": {"workers": 1, "segment_chunks": 4, "segments_per_update": 2, "total_env_steps": 10**9,
+                      "max_iterations": 2, "eval_every": 2, "eval_episodes": 1, "checkpoint_every": 2,
+                      "max_episode_steps": 20, "tensorboard": False, "ppo.epochs": 1, "ppo.minibatch": 8,
+                      "ppo.critic_warmup_updates": 1},
+            "grid": {"method": ["gaussian"], "sigma": [0.1]}}  # fmt: skip
+    path = _write(tmp_path, spec)
+    out = _sweep(path, tmp_path)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "1 run(s) done now, 0 finished before" in out.stdout
+    data = tmp_path / "data" / "gaussian-sigma0.1-s0"
+    assert sorted(p.name for p in data.iterdir()) == ["config.json", "evals.jsonl", "heldout.json",
+                                                      "history.jsonl", "summary.json"]  # fmt: skip
+    cfg = json.loads((data / "config.json").read_text())
+    assert (cfg["method"], cfg["sigma"], cfg["workers"], cfg["seed"]) == ("gaussian", 0.1, 1, 0)
+    held = json.loads((data / "heldout.json").read_text())
+    assert len(held["episodes"]) == 2
+    assert json.loads((data / "summary.json").read_text())["status"] == "finished"
+    report = json.loads((tmp_path / "data" / "report.json").read_text())
+    assert report["arms"][0]["seeds"] == 1 and report["arms"][0]["heldout"]["values"] == [held["success_at_end"]]
+    assert (tmp_path / "data" / "sweep.yaml").read_text() == path.read_text()
+
+    # finished: nothing starts again
+    history = (data / "history.jsonl").read_text()
+    again = _sweep(path, tmp_path)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "0 run(s) done now, 1 finished before" in again.stdout and "== sweep" not in again.stdout
+
+    # trained but not evaluated: only the held-out evaluation runs, the training is not repeated
+    (data / "heldout.json").unlink()
+    third = _sweep(path, tmp_path)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert "1 run(s) done now" in third.stdout and "it    1" not in third.stdout
+    assert (data / "heldout.json").exists() and (data / "history.jsonl").read_text() == history

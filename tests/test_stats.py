@@ -1,0 +1,63 @@
+"""The learning-run statistics against hand-computed cases and independent references."""
+
+import math
+
+import numpy as np
+import pytest
+
+from structrl.stats import binomial_se, bootstrap_ci, steps_to_threshold, steps_to_threshold_ci, welch_t
+
+
+def test_steps_to_threshold_is_the_first_evaluation_at_or_above_it():
+    steps, success = [0, 10, 20, 30, 40], [0.3, 0.5, 0.45, 0.8, 0.9]
+    assert steps_to_threshold(steps, success, 0.5) == 10
+    assert steps_to_threshold(steps, success, 0.8) == 30  # reached exactly
+    assert steps_to_threshold(steps, success, 0.95) is None
+    assert steps_to_threshold(steps, success, 0.3) == 0
+    # order of the evaluations is by env steps, not by position
+    assert steps_to_threshold([30, 0, 10], [0.9, 0.1, 0.85], 0.8) == 10
+
+
+def test_steps_to_threshold_over_seeds_counts_censored_runs_and_averages_the_rest():
+    runs = [([0, 10, 20], [0.2, 0.8, 0.9]), ([0, 10, 20], [0.2, 0.4, 0.85]), ([0, 10, 20], [0.2, 0.3, 0.4])]
+    out = steps_to_threshold_ci(runs, 0.8)
+    assert (out["runs"], out["reached"], out["mean"]) == (3, 2, 15.0)
+    lo, hi = out["ci"]
+    assert 10 <= lo <= 15 <= hi <= 20  # resamples of {10, 20}: means in [10, 20]
+    none = steps_to_threshold_ci(runs, 0.95)
+    assert none["reached"] == 0 and none["mean"] is None and none["ci"] is None
+
+
+def test_bootstrap_interval_matches_a_slow_resampling_loop_and_covers_the_mean():
+    x = np.array([0.5, 0.6, 0.52, 0.7, 0.58])
+    lo, hi = bootstrap_ci(x, resamples=2000, seed=3)
+    # the same resamples drawn one at a time
+    rng = np.random.default_rng(3)
+    idx = rng.integers(0, x.size, size=(2000, x.size))
+    means = [sum(x[j] for j in row) / x.size for row in idx]
+    assert (lo, hi) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+    assert lo < x.mean() < hi
+    assert x.min() <= lo and hi <= x.max()
+    # a generic statistic goes through the per-resample path and agrees with the vectorised mean
+    assert bootstrap_ci(x, stat=lambda v: float(np.mean(v)), resamples=2000, seed=3) == pytest.approx((lo, hi))
+    assert bootstrap_ci([0.4, 0.4, 0.4]) == pytest.approx((0.4, 0.4))
+    with pytest.raises(ValueError, match="non-empty"):
+        bootstrap_ci([])
+
+
+def test_welch_t_matches_scipys_unequal_variance_test_and_a_hand_computation():
+    from scipy.stats import ttest_ind
+
+    a, b = [0.54, 0.50, 0.56, 0.61, 0.47], [0.60, 0.58, 0.64]
+    out = welch_t(a, b)
+    ref = ttest_ind(a, b, equal_var=False)
+    assert out["t"] == pytest.approx(ref.statistic) and out["p"] == pytest.approx(ref.pvalue)
+    va, vb = np.var(a, ddof=1) / 5, np.var(b, ddof=1) / 3
+    assert out["t"] == pytest.approx((np.mean(a) - np.mean(b)) / math.sqrt(va + vb))
+    assert out["df"] == pytest.approx((va + vb) ** 2 / (va**2 / 4 + vb**2 / 2))
+    assert welch_t([0.5, 0.5], [0.5, 0.5])["p"] == 1.0
+
+
+def test_binomial_standard_error():
+    assert binomial_se(0.5, 100) == pytest.approx(0.05)
+    assert binomial_se(0.0, 50) == 0.0
