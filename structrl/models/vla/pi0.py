@@ -267,8 +267,10 @@ class Pi0Flow(FlowModel):
         states = state.detach().cpu().numpy() if c.pi05 else None
         tokens, token_mask = tokenize_prompts(self.tokenizer, self._prompts(obs, b), c.max_token_len, states=states,
                                               bins=c.state_bins, device=state.device)  # fmt: skip
-        # transformers' Gemma embedding already multiplies by sqrt(width), as pi0 scales its language tokens
-        embeds.append(pg.language_model.embed_tokens(tokens).to(embeds[0].dtype))
+        # pi0 scales its language embeddings by sqrt(width); written out here because transformers'
+        # own embedding module applies that scale in some versions and not in others
+        table = pg.language_model.embed_tokens.weight
+        embeds.append((F.embedding(tokens, table) * math.sqrt(table.shape[1])).to(embeds[0].dtype))
         pad = torch.cat([torch.ones(e.shape[:2], dtype=torch.bool, device=state.device) for e in embeds[:-1]]
                         + [token_mask], dim=1)  # fmt: skip
         return torch.cat(embeds, dim=1), pad, state
