@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from structrl.agent import ExplorationSpec
-from structrl.exploration import METHODS
+from structrl.exploration import CONSISTENCY_VARIANTS, METHODS, action_space_methods
 
 # The paper's comparisons (Sec. 5, ablation b) at one base noise level in the policy's action
 # space (controller units); the in-chain methods ignore it and use their own scales.
@@ -33,7 +33,21 @@ TASKS: dict[str, TaskPreset] = {
 }
 
 
-def method(name: str, sigma: float | None = None) -> ExplorationSpec:
-    """The exploration of registered method `name` (a ValueError naming the known ones if none)."""
+def method(
+    name: str, sigma: float | None = None, *, consistency: str | None = None, denoise_steps: int | None = None
+) -> ExplorationSpec:
+    """The exploration of registered method `name` (a ValueError naming the known ones if none).
+    `consistency` picks a train-inference consistency variant of an action-space method (the
+    paper's ablation c: last_last, 2ndlast_2ndlast, 2ndlast_last, random_last); `denoise_steps`
+    replaces the checkpoint's T for the run (ablation d)."""
     METHODS[name]  # raises for an unknown name
-    return ExplorationSpec(name, METHOD_SIGMA if sigma is None else sigma)
+    overrides: tuple = ()
+    if consistency is not None:
+        if consistency not in CONSISTENCY_VARIANTS:
+            raise ValueError(f"unknown consistency variant {consistency!r}; known: {sorted(CONSISTENCY_VARIANTS)}")
+        if name not in action_space_methods():
+            raise ValueError(
+                f"consistency variants are for action-space methods {action_space_methods()}, not {name!r}"
+            )
+        overrides = tuple(CONSISTENCY_VARIANTS[consistency].items())
+    return ExplorationSpec(name, METHOD_SIGMA if sigma is None else sigma, overrides, denoise_steps)

@@ -52,6 +52,10 @@ class TrainConfig:
     checkpoint: str  # SFT checkpoint to fine-tune
     method: str = "structrl"
     sigma: float | None = None  # base noise level; None: the method preset's
+    # the paper's ablation (c) for action-space methods: last_last (the default replay), 2ndlast_2ndlast,
+    # 2ndlast_last, random_last (<training replay>_<inference>; see structrl.exploration.CONSISTENCY_VARIANTS)
+    consistency: str | None = None
+    denoise_steps: int | None = None  # T for the run instead of the checkpoint's (ablation d)
     workers: int = 2
     # rollout simulation: "cpu" (one ManiSkill process per worker), "gpu" (each worker steps
     # envs_per_worker GPU-vectorised envs as one batch) or "auto" (gpu when the cluster has one)
@@ -87,7 +91,7 @@ class TrainConfig:
     tensorboard: bool = True
 
     def __post_init__(self) -> None:
-        method(self.method, self.sigma)  # validates the method name
+        method(self.method, self.sigma, consistency=self.consistency, denoise_steps=self.denoise_steps)  # validates
         if self.workers < 1 or self.segments_per_update < 1 or self.total_env_steps < 1:
             raise ValueError("workers, segments_per_update and total_env_steps must be >= 1")
         if self.keep_versions is not None and self.keep_versions < 1:
@@ -163,7 +167,7 @@ class Trainer:
         # evaluation keeps the task's own episode end and reports success
         self.train_env = replace(self.env, ignore_terminations="dense" in (self.env.reward_mode or ""))
         self.segment_chunks = cfg.segment_chunks or preset.segment_chunks
-        self.exploration = method(cfg.method, cfg.sigma)
+        self.exploration = method(cfg.method, cfg.sigma, consistency=cfg.consistency, denoise_steps=cfg.denoise_steps)
         self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
         self._weights: WeightStore | None = None  # for pinning queued evaluations (made on first use)
         self._evaluated: set[int] = set()  # versions queued for evaluation by this run

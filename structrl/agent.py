@@ -10,7 +10,7 @@ from the family the checkpoint or config names.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -30,29 +30,38 @@ MODEL_PREFIX = "model."
 
 @dataclass(frozen=True)
 class ExplorationSpec:
-    """Which exploration method, at which base noise level, with which overrides (JSON-able)."""
+    """Which exploration method, at which base noise level, with which overrides (JSON-able), and
+    optionally the number of denoising steps T to use instead of the checkpoint's (the agent then
+    acts, trains and checkpoints at that T)."""
 
     method: str = "structrl"
     sigma: float = 0.2
     overrides: tuple[tuple[str, object], ...] = ()
+    denoise_steps: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.denoise_steps is not None and self.denoise_steps < 1:
+            raise ValueError(f"denoise_steps must be >= 1, got {self.denoise_steps}")
 
     def build(self, model: FlowModel, denoise_steps: int) -> ExplorationScheme:
         return make_scheme(self.method, model, denoise_steps=denoise_steps, sigma=self.sigma, **dict(self.overrides))
 
     def to_dict(self) -> dict:
-        return {"method": self.method, "sigma": self.sigma, "overrides": [list(kv) for kv in self.overrides]}
+        d = {"method": self.method, "sigma": self.sigma, "overrides": [list(kv) for kv in self.overrides]}
+        return d if self.denoise_steps is None else {**d, "denoise_steps": self.denoise_steps}
 
     @classmethod
     def from_dict(cls, d: dict) -> ExplorationSpec:
         method = d["method"] if "method" in d else d["scheme"]  # "scheme": the key of older checkpoints
-        return cls(
-            method=method, sigma=float(d["sigma"]), overrides=tuple(tuple(kv) for kv in d.get("overrides", []))
-        )
+        return cls(method=method, sigma=float(d["sigma"]), overrides=tuple(tuple(kv) for kv in d.get("overrides", [])),
+                   denoise_steps=d.get("denoise_steps"))  # fmt: skip
 
 
 class Agent(nn.Module):
     def __init__(self, model: FlowModel, stats: NormStats, policy: PolicyConfig, exploration: ExplorationSpec) -> None:
         super().__init__()
+        if exploration.denoise_steps is not None:
+            policy = replace(policy, denoise_steps=exploration.denoise_steps)
         self.model = model
         self.scheme = exploration.build(model, policy.denoise_steps)
         self.value = ValueHead(model.context_dim)
