@@ -280,6 +280,16 @@ def test_bf16_autocast_runs_close_to_float32():
     assert (v16 - v).abs().max() < 0.05 * v.abs().max()
 
 
+@pytest.mark.parametrize("family", FAMILIES)
+def test_bf16_weights_run(family):
+    model = _model(family).to(torch.bfloat16)
+    with torch.no_grad():
+        ctx = model.encode(_obs())
+        v, h = model.velocity(torch.randn(3, C, D), torch.tensor(0.4), ctx)
+    assert v.dtype == torch.float32 and torch.isfinite(v).all() and torch.isfinite(h).all()
+    assert ctx.features.dtype == torch.float32 and ctx.keys[0].dtype == torch.bfloat16
+
+
 # ---------------------------------------------------------------------------- registry, checkpoints
 def test_build_by_family_name_and_a_json_round_trip_of_the_config():
     for family, cls in (("pi0", Pi0Flow), ("pi05", Pi05Flow)):

@@ -262,7 +262,9 @@ class Pi0Flow(FlowModel):
             raise ValueError("obs.images have different batch sizes")
         state = self._state(obs, b)
         pg = self.paligemma
-        embeds = [pg.multi_modal_projector(pg.vision_tower(pixel_values=x).last_hidden_state) for x in images]
+        pixels = pg.vision_tower.embeddings.patch_embedding.weight.dtype  # float32, or bf16 weights
+        embeds = [pg.multi_modal_projector(pg.vision_tower(pixel_values=x.to(pixels)).last_hidden_state)
+                  for x in images]  # fmt: skip
         c = self.config
         states = state.detach().cpu().numpy() if c.pi05 else None
         tokens, token_mask = tokenize_prompts(self.tokenizer, self._prompts(obs, b), c.max_token_len, states=states,
@@ -274,6 +276,10 @@ class Pi0Flow(FlowModel):
         pad = torch.cat([torch.ones(e.shape[:2], dtype=torch.bool, device=state.device) for e in embeds[:-1]]
                         + [token_mask], dim=1)  # fmt: skip
         return torch.cat(embeds, dim=1), pad, state
+
+    def _state_token(self, state: torch.Tensor) -> torch.Tensor:
+        """pi0's state token [B, 1, W] from the padded state."""
+        return self.state_proj(state.to(self.state_proj.weight.dtype))[:, None]
 
     def _suffix(self, tokens: torch.Tensor, ctx: PrefixContext, cond: torch.Tensor | None) -> torch.Tensor:
         """The expert's hidden [B, S, W] over suffix tokens [B, S, W] (the first S of the suffix)."""
@@ -296,7 +302,7 @@ class Pi0Flow(FlowModel):
                 real = pad[..., None].to(hidden.dtype)
                 features = (hidden * real).sum(1) / real.sum(1).clamp_min(1.0)
             else:
-                features = self._suffix(self.state_proj(state)[:, None], ctx, None)[:, 0]
+                features = self._suffix(self._state_token(state), ctx, None)[:, 0]
         ctx.features = features.float()
         return ctx
 
@@ -306,7 +312,8 @@ class Pi0Flow(FlowModel):
             raise ValueError(f"x_t must be [B, C<={self.chunk_size}, {self.action_dim}], got {list(x_t.shape)}")
         t = t.reshape(1).expand(b) if t.ndim == 0 else t
         with self._autocast():
-            actions = self.action_in_proj(F.pad(x_t, (0, self.config.padded_action_dim - d)))
+            padded = F.pad(x_t, (0, self.config.padded_action_dim - d))
+            actions = self.action_in_proj(padded.to(self.action_in_proj.weight.dtype))
             temb = time_embedding(t, self.hidden_dim).to(actions.dtype)
             if self.PI05:
                 cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(temb))))
@@ -315,7 +322,7 @@ class Pi0Flow(FlowModel):
                 cond = None
                 mixed = torch.cat([actions, temb[:, None].expand_as(actions)], dim=-1)
                 tokens = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(mixed)))
-                tokens = torch.cat([self.state_proj(ctx.state)[:, None].to(tokens.dtype), tokens], dim=1)
+                tokens = torch.cat([self._state_token(ctx.state).to(tokens.dtype), tokens], dim=1)
             h = self._suffix(tokens, ctx, cond)[:, -c:]
             v = self.action_out_proj(h)[..., :d]
         return v.float(), h.float()
