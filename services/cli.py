@@ -49,6 +49,7 @@ from structrl.envs.maniskill import TASK_HORIZONS, EnvSpec
 from structrl.evaluation import evaluate
 from structrl.policy import FlowPolicy
 from structrl.sft import ModelSize, SFTConfig, train_sft
+from structrl.stats import binomial_se
 
 T = TypeVar("T")
 # A subcommand's config fields are its flags (`--checkpoint`, not `--cfg.checkpoint`); the fields of
@@ -289,27 +290,35 @@ class QuickstartConfig:
     demos: int = 10
     sft_steps: int = 2000
     eval_episodes: int = 50
+    # the SFT policy and the fine-tuned one are evaluated on the same eval_episodes seeds from here,
+    # disjoint from the demos' seeds (0+) and from the training run's evaluation seeds (100000+)
+    heldout_seed: int = 300_000
     videos: int = 2
     workers: int = 2
-    train_env_steps: int = 6000  # 0 skips the RL stage
+    train_env_steps: int = 40_000  # 0 skips the RL stage
     method: str = "structrl"
+    sigma: float | None = None  # the method preset's when None
+    seed: int = 0  # of the demos, SFT and PPO: another seed is an independent run of the whole job
     out: str = "runs/quickstart"
     model: ModelSize = field(default_factory=ModelSize)
 
     def __post_init__(self) -> None:
         if self.task not in TASK_HORIZONS:
             raise ValueError(f"unknown task {self.task!r}; supported: {sorted(TASK_HORIZONS)}")
+        if self.eval_episodes < 1 or self.train_env_steps < 0:
+            raise ValueError("eval_episodes must be >= 1 and train_env_steps >= 0")
 
 
 def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
-    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a short PPO run.
-    A stop signal ends the stage in progress as that stage's own command would end, and the later
-    stages do not run; run it again to reuse the demos and resume SFT and training."""
+    """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a PPO run -> the
+    fine-tuned policy evaluated on the SFT policy's seeds. A stop signal ends the stage in progress
+    as that stage's own command would end, and the later stages do not run; run it again to reuse
+    the demos and resume SFT and training."""
     t0 = time.perf_counter()
     out = Path(cfg.out)
-    demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", cfg.demos, 0)
+    demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", cfg.demos, cfg.seed)
     if not (demo_dir / "manifest.json").exists():
-        run_demos(DemosConfig(task=cfg.task, n=cfg.demos, workers=cfg.workers, out=str(demo_dir)))
+        run_demos(DemosConfig(task=cfg.task, n=cfg.demos, seed=cfg.seed, workers=cfg.workers, out=str(demo_dir)))
     else:
         print(f"reusing demos in {demo_dir}")
     ckpt = run_sft(
@@ -318,31 +327,37 @@ def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
             out_dir=str(out / "sft" / cfg.task),
             steps=cfg.sft_steps,
             checkpoint_every=max(1, cfg.sft_steps // 2),
+            seed=cfg.seed,
             model=cfg.model,
         )
     )
-    report = run_eval(
-        EvalConfig(
-            checkpoint=str(ckpt),
-            episodes=cfg.eval_episodes,
-            videos=cfg.videos,
-            out=str(out / "eval" / f"{cfg.task}.json"),
-        )
-    )
+    heldout = dict(episodes=cfg.eval_episodes, seed=cfg.heldout_seed)
+    report = run_eval(EvalConfig(checkpoint=str(ckpt), videos=cfg.videos, out=str(out / "eval" / f"{cfg.task}.json"),
+                                 **heldout))  # fmt: skip
     if cfg.train_env_steps > 0:
-        # a short demonstration run: smaller updates than the default, so a few happen
-        train = ppo_train.TrainConfig(checkpoint=str(ckpt), method=cfg.method, total_env_steps=cfg.train_env_steps,
-                                      segments_per_update=8, eval_every=5, eval_episodes=10, checkpoint_every=10,
-                                      out_dir=str(out / "train"))  # fmt: skip
+        train = ppo_train.TrainConfig(checkpoint=str(ckpt), method=cfg.method, sigma=cfg.sigma, seed=cfg.seed,
+                                      total_env_steps=cfg.train_env_steps, workers=cfg.workers, eval_every=5,
+                                      eval_episodes=10, checkpoint_every=10, out_dir=str(out / "train"))  # fmt: skip
         summary = run_train(train)
         run_plot(PlotConfig(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
                             title=f"{cfg.method} on {cfg.task}"))  # fmt: skip
-        report["train"] = summary
+        tuned = run_eval(EvalConfig(checkpoint=summary["checkpoint"], out=str(out / "eval" / f"{cfg.task}-ppo.json"),
+                                    **heldout))  # fmt: skip
+        report = {"sft": report, "ppo": tuned, "train": summary}
+        n = cfg.eval_episodes
+        a, b = report["sft"]["success_at_end"], tuned["success_at_end"]
+        line = (f"{cfg.task} on the same {n} held-out seeds ({cfg.heldout_seed}+): SFT {100 * a:.0f} % "
+                f"(+- {100 * binomial_se(a, n):.0f}), after {summary['env_steps']} env steps of {cfg.method} PPO "
+                f"{100 * b:.0f} % (+- {100 * binomial_se(b, n):.0f}); +- is the standard error")  # fmt: skip
+        report["comparison"] = line
+        print(line)
         print(f"training history: {summary['run_dir']}/history.jsonl, evaluations: {summary['run_dir']}/evals.jsonl, "
               f"TensorBoard: {summary['run_dir']}/tensorboard, Prometheus targets: "
               f"{summary['run_dir']}/prometheus_targets.json, Ray's metrics: "
               f"{summary['run_dir']}/ray_metrics.json")  # fmt: skip
-    print(f"quickstart finished in {time.perf_counter() - t0:.0f} s")
+    report["seconds"] = time.perf_counter() - t0
+    (out / "quickstart.json").write_text(json.dumps(report, indent=1, default=str))
+    print(f"quickstart finished in {report['seconds']:.0f} s; summary: {out / 'quickstart.json'}")
     return report
 
 

@@ -12,7 +12,7 @@ import tyro
 from services.awac_run import AWACOptions
 
 STRUCTRL = Path(sys.executable).parent / "structrl"  # the console script of this environment
-SUBCOMMANDS = ("demos", "sft", "eval", "dilution", "train", "plot", "quickstart", "serve", "client-demo",
+SUBCOMMANDS = ("demos", "sft", "eval", "dilution", "train", "sweep", "plot", "quickstart", "serve", "client-demo",
                "robot-sim", "awac", "stack")  # fmt: skip
 
 
