@@ -189,7 +189,7 @@ def vla_preset(name: str, **overrides: Any) -> Pi0Config:
         "pi0-tiny": {"chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT,
                      "max_token_len": 16},
         "pi05-tiny": {"pi05": True, "chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT,
-                      "max_token_len": 48},
+                      "max_token_len": 64},
     }  # fmt: skip
     if name not in presets:
         raise ValueError(f"unknown VLA preset {name!r}; known: {', '.join(presets)}")
