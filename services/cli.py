@@ -40,7 +40,7 @@ from tyro.extras import SubcommandApp
 from services import awac_run, client_demo, robot_sim, stack, sweep
 from services import train as ppo_train
 from services.inference.config import ServeConfig
-from services.plot import plot_runs
+from services.plot import plot_heatmap, plot_runs
 from services.process import Stopped, stop_on_signals
 from structrl import dilution
 from structrl.checkpoint import load_checkpoint
@@ -245,18 +245,34 @@ def run_train(cfg: Flags[ppo_train.TrainConfig]) -> dict:
 
 @dataclass(frozen=True)
 class PlotConfig:
-    """Which runs `structrl plot` draws, and into which PNG."""
+    """Which runs `structrl plot` draws (learning curves), or which sweep report (a heat map), and
+    into which PNG."""
 
-    runs: tuple[str, ...]  # run directories (runs/train/<run_id>)
+    runs: tuple[str, ...] = ()  # run directories (runs/train/<run_id>, docs/data/<sweep>/<run_id>)
     out: str = "runs/plots/learning_curves.png"
     title: str = ""
+    report: str | None = None  # a sweep's report.json: a heat map of held-out success over --x and --y
+    x: str = "sigma"
+    y: str = "ppo.actor_lr"
+
+    def __post_init__(self) -> None:
+        if bool(self.runs) == bool(self.report):
+            raise ValueError("give --runs (learning curves) or --report (a sweep's heat map), not both or neither")
 
 
 def run_plot(cfg: Flags[PlotConfig]) -> dict:
-    """Learning curves (success against env steps, mean and spread over seeds) of runs in one PNG."""
+    """Learning curves (success against env steps, mean and spread over seeds) of runs in one PNG,
+    or a sweep's heat map of held-out success over two of its settings."""
+    if cfg.report:
+        cells = plot_heatmap(json.loads(Path(cfg.report).read_text()), Path(cfg.out), x=cfg.x, y=cfg.y,
+                             title=cfg.title)  # fmt: skip
+        for k, v in cells.items():
+            print(f"{k:50s} held-out success {v:.2f}")
+        print(f"plot: {cfg.out}")
+        return cells
     summary = plot_runs([Path(r) for r in cfg.runs], Path(cfg.out), title=cfg.title)
     for m, s in summary.items():
-        print(f"{m:22s} seeds {s['seeds']}  final success mean {s['final_mean']:.2f} "
+        print(f"{m:40s} seeds {s['seeds']}  final success mean {s['final_mean']:.2f} "
               f"[{s['final_min']:.2f}, {s['final_max']:.2f}]")  # fmt: skip
     print(f"plot: {cfg.out}")
     return summary

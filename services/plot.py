@@ -1,53 +1,106 @@
-"""`structrl plot`: learning curves of several runs (success against env steps) in one PNG.
+"""`structrl plot`: learning curves of several runs (success against env steps) in one PNG, and
+a sweep's heat map (held-out success over two settings, one panel per method).
 
-Runs are grouped by method; each group shows the mean over its seeds and the min-max spread,
-using each run's evals.jsonl (success at end on the fixed evaluation seeds).
+Runs are grouped by arm: the run directory's name without its `-s<seed>` suffix (a sweep's run
+ids are `<label>-s<seed>`), so the seeds of one setting form one curve. Each curve is the mean
+over its seeds of success at end on the run's fixed evaluation seeds (evals.jsonl), with the
+min-max spread over seeds shaded and the number of seeds in the legend.
 """
 
 from __future__ import annotations
 
 import json
+import re
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
 
-def load_run(run_dir: Path) -> tuple[str, np.ndarray, np.ndarray]:
-    cfg = json.loads((run_dir / "config.json").read_text())
+def arm_of(run_dir: Path) -> str:
+    """A run's arm: its directory name without a trailing `-s<seed>`."""
+    return re.sub(r"-s\d+$", "", run_dir.name.rstrip("/")) or run_dir.name
+
+
+def load_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(env steps, success at end) of a run's evaluations, one per weight version, by env steps."""
     rows = [json.loads(line) for line in (run_dir / "evals.jsonl").read_text().splitlines() if line.strip()]
     if not rows:
         raise ValueError(f"{run_dir} has no evaluations yet")
-    rows.sort(key=lambda r: r["env_steps"])
-    return cfg["method"], np.array([r["env_steps"] for r in rows]), np.array([r["success_at_end"] for r in rows])
+    rows = sorted({r["version"]: r for r in rows}.values(), key=lambda r: r["env_steps"])
+    return np.array([r["env_steps"] for r in rows]), np.array([r["success_at_end"] for r in rows])
 
 
-def plot_runs(run_dirs: list[Path], out: Path, *, title: str = "") -> dict:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def plot_runs(run_dirs: list[Path], out: Path, *, title: str = "") -> dict:
+    plt = _pyplot()
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     for d in run_dirs:
-        m, x, y = load_run(d)
-        groups[m].append((x, y))
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+        groups[arm_of(Path(d))].append(load_run(Path(d)))
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
     summary = {}
-    for m, curves in sorted(groups.items()):
+    for arm, curves in sorted(groups.items()):
+        # seeds evaluated at different env steps: each curve is interpolated onto the union of them,
+        # and the group ends where its shortest run ends (no extrapolation)
+        end = min(x[-1] for x, _ in curves)
         grid = np.unique(np.concatenate([x for x, _ in curves]))
+        grid = grid[grid <= end]
         ys = np.stack([np.interp(grid, x, y) for x, y in curves])
         mean = ys.mean(0)
-        ax.plot(grid, mean, label=f"{m} (n={len(curves)})")
+        (line,) = ax.plot(grid, mean, label=f"{arm} (n={len(curves)} seed{'s' if len(curves) > 1 else ''})")
         if len(curves) > 1:
-            ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.2)
-        summary[m] = {"seeds": len(curves), "final_mean": float(mean[-1]), "final_min": float(ys[:, -1].min()),
-                      "final_max": float(ys[:, -1].max())}  # fmt: skip
-    ax.set(xlabel="env steps", ylabel="success at end (eval seeds)", ylim=(-0.02, 1.02), title=title)
+            ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.18, color=line.get_color(), linewidth=0)
+        summary[arm] = {"seeds": len(curves), "final_mean": float(mean[-1]), "final_min": float(ys[:, -1].min()),
+                        "final_max": float(ys[:, -1].max())}  # fmt: skip
+    ax.set(xlabel="env steps", ylabel="success at end (training-time eval seeds)", ylim=(-0.02, 1.02), title=title)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8, title="mean over seeds; band: min-max", title_fontsize=8)
     fig.tight_layout()
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return summary
+
+
+def plot_heatmap(report: dict, out: Path, *, x: str, y: str, title: str = "") -> dict:
+    """Held-out success (mean over seeds) of a sweep's arms (`structrl sweep`'s report.json) over
+    settings `x` and `y` (train flags, e.g. sigma and ppo.actor_lr), one panel per method."""
+    plt = _pyplot()
+    arms = [a for a in report["arms"] if "heldout" in a and x in a["flags"] and y in a["flags"]]
+    if not arms:
+        raise ValueError(f"no arm of {report.get('name')!r} has a held-out evaluation and both {x!r} and {y!r}")
+    methods = sorted({a["method"] for a in arms})
+    xs = sorted({a["flags"][x] for a in arms})
+    ys = sorted({a["flags"][y] for a in arms})
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods) + 1.2, 3.4), squeeze=False)
+    cells = {}
+    for ax, m in zip(axes[0], methods, strict=True):
+        grid = np.full((len(ys), len(xs)), np.nan)
+        for a in (a for a in arms if a["method"] == m):
+            i, j = ys.index(a["flags"][y]), xs.index(a["flags"][x])
+            grid[i, j] = a["heldout"]["mean"]
+            cells[f"{m} {y}={a['flags'][y]:g} {x}={a['flags'][x]:g}"] = a["heldout"]["mean"]
+        im = ax.imshow(grid, vmin=0, vmax=1, cmap="viridis", origin="lower", aspect="auto")
+        for i, j in np.ndindex(grid.shape):
+            if not np.isnan(grid[i, j]):
+                ax.text(j, i, f"{100 * grid[i, j]:.0f}", ha="center", va="center",
+                        color="black" if grid[i, j] > 0.5 else "white", fontsize=9)  # fmt: skip
+        ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
+        ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
+        n = {a["seeds"] for a in arms if a["method"] == m}
+        ax.set(xlabel=x, ylabel=y, title=f"{m} (seeds per cell: {', '.join(map(str, sorted(n)))})")
+    fig.colorbar(im, ax=axes[0].tolist(), label="held-out success at end")
+    if title:
+        fig.suptitle(title)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return cells

@@ -70,7 +70,7 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     from services.plot import plot_runs
 
     curves = plot_runs([run_dir], tmp_path / "curve.png")
-    assert curves["structrl"]["seeds"] == 1 and (tmp_path / "curve.png").stat().st_size > 5000
+    assert curves["few"]["seeds"] == 1 and (tmp_path / "curve.png").stat().st_size > 5000
 
     # resume: the learner continues from its checkpoint and the version in Redis
     resumed = train(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="few", max_iterations=6), log=lambda *_: None)
