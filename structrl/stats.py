@@ -90,3 +90,33 @@ def binomial_se(p: float, n: int) -> float:
     if n < 1:
         raise ValueError("n must be >= 1")
     return math.sqrt(p * (1 - p) / n)
+
+
+def chunk_noise_stats(action: np.ndarray, clean: np.ndarray, groups: dict[str, Sequence[int]]) -> dict[str, float]:
+    """What the exploration did to executed chunks [N, C, D] against the noise-free decoder output:
+
+    - `noise_lag1_<group>`: the lag-1 autocorrelation along the chunk of the executed noise
+      e = action - clean, pooled over rows and the group's dims, sum(e_k e_{k+1}) /
+      sqrt(sum e_k^2 sum e_{k+1}^2) (uncentred: the noise has mean zero); NaN without noise;
+    - `jerk_executed` / `jerk_clean`: the mean squared second difference along the chunk,
+      ||a_{k+1} - 2 a_k + a_{k-1}||^2 over the pos and rot dims. The actions are end-effector delta
+      poses (velocity commands), so this is the jerk up to the control period's square.
+    """
+    a, c = np.asarray(action, dtype=np.float64), np.asarray(clean, dtype=np.float64)
+    if a.shape != c.shape or a.ndim != 3:
+        raise ValueError(f"action and clean must both be [N, C, D], got {a.shape} and {c.shape}")
+    e = a - c
+    out: dict[str, float] = {}
+    for name, dims in groups.items():
+        dims = list(dims)
+        if not dims or a.shape[1] < 2:
+            continue
+        x, y = e[:, :-1, dims], e[:, 1:, dims]
+        den = math.sqrt(float((x * x).sum()) * float((y * y).sum()))
+        out[f"noise_lag1_{name}"] = float((x * y).sum()) / den if den > 0 else math.nan
+    motion = [d for g in ("pos", "rot") for d in groups.get(g, ())]
+    if motion and a.shape[1] >= 3:
+        for key, arr in (("jerk_executed", a), ("jerk_clean", c)):
+            d2 = arr[:, 2:, motion] - 2 * arr[:, 1:-1, motion] + arr[:, :-2, motion]
+            out[key] = float((d2**2).sum(axis=-1).mean())
+    return out

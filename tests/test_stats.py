@@ -61,3 +61,39 @@ def test_welch_t_matches_scipys_unequal_variance_test_and_a_hand_computation():
 def test_binomial_standard_error():
     assert binomial_se(0.5, 100) == pytest.approx(0.05)
     assert binomial_se(0.0, 50) == 0.0
+
+
+def test_chunk_noise_stats_against_a_slow_loop_and_the_ar1_law():
+    import torch
+
+    from structrl.envs.groups import action_groups
+    from structrl.noise import StructuredLaw
+    from structrl.stats import chunk_noise_stats
+
+    groups = action_groups("pd_ee_delta_pose")
+    names = {g: list(groups.indices(g)) for g in ("pos", "rot", "grip")}
+    n, c, d = 4000, 10, groups.action_dim
+    rho = torch.tensor([0.8] * 3 + [0.3] * 3 + [0.0])
+    law = StructuredLaw(torch.full((n, c, d), 0.05), rho)
+    gen = torch.Generator().manual_seed(0)
+    noise = law.draw(gen).numpy()
+    clean = np.random.default_rng(1).normal(size=(n, c, d))
+    out = chunk_noise_stats(clean + noise, clean, names)
+    # the AR(1) law's own correlation per group
+    assert out["noise_lag1_pos"] == pytest.approx(0.8, abs=0.01)
+    assert out["noise_lag1_rot"] == pytest.approx(0.3, abs=0.02)
+    assert out["noise_lag1_grip"] == pytest.approx(0.0, abs=0.02)
+    # a slow loop on a small case
+    rng = np.random.default_rng(2)
+    a, cl = rng.normal(size=(3, 5, 7)), rng.normal(size=(3, 5, 7))
+    small = chunk_noise_stats(a, cl, names)
+    e = a - cl
+    num = sum(e[i, k, j] * e[i, k + 1, j] for i in range(3) for k in range(4) for j in names["pos"])
+    s0 = sum(e[i, k, j] ** 2 for i in range(3) for k in range(4) for j in names["pos"])
+    s1 = sum(e[i, k + 1, j] ** 2 for i in range(3) for k in range(4) for j in names["pos"])
+    assert small["noise_lag1_pos"] == pytest.approx(num / math.sqrt(s0 * s1))
+    motion = names["pos"] + names["rot"]
+    jerk = sum(sum((a[i, k + 1, j] - 2 * a[i, k, j] + a[i, k - 1, j]) ** 2 for j in motion)
+               for i in range(3) for k in range(1, 4)) / 9  # fmt: skip
+    assert small["jerk_executed"] == pytest.approx(jerk)
+    assert math.isnan(chunk_noise_stats(cl, cl, names)["noise_lag1_pos"])

@@ -21,6 +21,7 @@ from structrl.exploration import Sampled
 from structrl.models.base import Observation
 from structrl.noise import RegularizerWeights, noise_regularizer
 from structrl.segment import Segment, SegmentBatch
+from structrl.stats import chunk_noise_stats
 from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, snapshot
 
 
@@ -164,6 +165,9 @@ class PPOLearner:
             value_mean=float(values.mean()), return_scale=scale,
         )  # fmt: skip
         stats.update(self.sigma_by_group(sampled))
+        groups = self.agent.model.action_groups
+        stats.update(chunk_noise_stats(sampled.action.numpy(), sampled.clean.numpy(),
+                                       {g: list(groups.indices(g)) for g in ("pos", "rot", "grip")}))  # fmt: skip
         return stats
 
     def sigma_by_group(self, sampled: Sampled) -> dict[str, float]:

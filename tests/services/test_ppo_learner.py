@@ -128,3 +128,18 @@ def test_a_train_state_saved_by_an_unfused_adam_resumes_into_the_fused_one(sft_c
     # the same Adam step from the same moments, up to the two implementations' float rounding
     for (name, pa), pb, p0 in zip(old.agent.named_parameters(), new.agent.parameters(), start, strict=True):
         torch.testing.assert_close(pb.detach() - p0, pa.detach() - p0, rtol=1e-3, atol=1e-9, msg=name)
+
+
+def test_an_update_reports_what_the_exploration_did_to_the_executed_chunks(sft_checkpoint, segments):
+    """The update's statistics carry the executed noise's lag-1 autocorrelation per group and the
+    jerk, computed from the segments' executed and noise-free chunks (structrl.stats reference)."""
+    from structrl.segment import SegmentBatch
+    from structrl.stats import chunk_noise_stats
+
+    stats = _learner(sft_checkpoint).update(segments)
+    sampled = SegmentBatch.stack(segments).sampled
+    ref = chunk_noise_stats(sampled.action.numpy(), sampled.clean.numpy(), {"pos": [0, 1, 2], "rot": [3, 4, 5],
+                                                                            "grip": [6]})  # fmt: skip
+    for key in ("noise_lag1_pos", "noise_lag1_rot", "noise_lag1_grip", "jerk_executed", "jerk_clean"):
+        assert np.isfinite(stats[key]) and stats[key] == pytest.approx(ref[key]), key
+    assert stats["jerk_executed"] > stats["jerk_clean"]  # the noise roughens the executed chunk
