@@ -107,3 +107,29 @@ def test_the_chunk_critic_reads_the_chunk_in_order_and_targets_track_by_polyak()
     polyak_update(target, critic, 0.1)
     for b, t, c in zip(before, target.parameters(), critic.parameters(), strict=True):
         torch.testing.assert_close(t, 0.9 * b + 0.1 * c)
+
+
+def test_the_learners_critic_path_equals_q_and_v_in_values_and_gradients():
+    """`embed` + `value_of` + `twin_q` (one trunk pass, both heads in one product) against `v` and `q`."""
+    torch.manual_seed(1)
+    critic = ChunkCritic(feature_dim=8, state_dim=4, action_dim=3, hidden=32, gru=16)
+    f, s, chunk = torch.randn(6, 8), torch.randn(6, 4), torch.randn(6, 5, 3)
+    params = list(critic.parameters())
+    q1, q2 = critic.q(f, s, chunk)
+    v = critic.v(f, s)
+    want = torch.autograd.grad((q1 * 1.5 - q2 + 0.3 * v).sum(), params)
+    emb = critic.embed(torch.cat([f, s], dim=-1))
+    q = critic.twin_q(emb, chunk)
+    v_fast = critic.value_of(emb)
+    assert q.shape == (6, 2)
+    torch.testing.assert_close(q[:, 0], q1)
+    torch.testing.assert_close(q[:, 1], q2)
+    torch.testing.assert_close(v_fast, v)
+    got = torch.autograd.grad((q[:, 0] * 1.5 - q[:, 1] + 0.3 * v_fast).sum(), params)
+    for (name, _), a, b in zip(critic.named_parameters(), got, want, strict=True):
+        torch.testing.assert_close(a, b, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def test_polyak_update_needs_matching_modules():
+    with pytest.raises(ValueError, match="parameters"):
+        polyak_update(ChunkCritic(8, 4, 3, hidden=8, gru=4), torch.nn.Linear(2, 2), 0.1)

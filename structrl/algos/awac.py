@@ -22,6 +22,7 @@ import copy
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -129,6 +130,25 @@ class ChunkCritic(nn.Module):
         x = torch.cat([s, h[-1]], dim=-1)
         return self.q_heads[0](x).squeeze(-1), self.q_heads[1](x).squeeze(-1)
 
+    # The learner's path: the same values as `v` and `q`, with each piece computed once and the
+    # twin heads in one matrix product (tests/test_awac.py holds the two paths equal).
+    def embed(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The state embedding [N, hidden] of inputs [N, feature_dim + state_dim] (features, then state)."""
+        return self.trunk(inputs)
+
+    def value_of(self, embedding: torch.Tensor) -> torch.Tensor:
+        """V [N] from `embed`'s output."""
+        return self.value(embedding).squeeze(-1)
+
+    def twin_q(self, embedding: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
+        """[B, 2]: (Q1, Q2) from `embed`'s output and chunks [B, C, D], both heads in one product."""
+        _, h = self.chunk_encoder(chunk)
+        x = torch.cat([embedding, h[-1]], dim=-1)
+        (l1, _, o1), (l2, _, o2) = self.q_heads
+        hidden = F.silu(F.linear(x, torch.cat([l1.weight, l2.weight]), torch.cat([l1.bias, l2.bias])))
+        # the two output rows act on their own head's half: a [2, 2 hidden] block-diagonal map
+        return F.linear(hidden, torch.block_diag(o1.weight, o2.weight), torch.cat([o1.bias, o2.bias]))
+
 
 def make_target(module: nn.Module) -> nn.Module:
     target = copy.deepcopy(module)
@@ -139,6 +159,8 @@ def make_target(module: nn.Module) -> nn.Module:
 
 @torch.no_grad()
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
-    """target <- (1 - tau) target + tau source, parameter by parameter."""
-    for t, s in zip(target.parameters(), source.parameters(), strict=True):
-        t.lerp_(s, tau)
+    """target <- (1 - tau) target + tau source, parameter by parameter (one foreach call)."""
+    targets, sources = list(target.parameters()), list(source.parameters())
+    if len(targets) != len(sources):
+        raise ValueError(f"target has {len(targets)} parameters, source {len(sources)}")
+    torch._foreach_lerp_(targets, sources, tau)

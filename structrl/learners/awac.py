@@ -75,7 +75,8 @@ class AWACLearner:
         self.target = make_target(self.critic)
         actor_params = list(agent.model.parameters()) + list(agent.scheme.parameters())
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, fused=True)  # as in PPOLearner
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, fused=True)
+        self._critic_params = list(self.critic.parameters())
+        self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, fused=True)
         self.generator = torch.Generator().manual_seed(seed)
         self.critic_updates = 0
         self.actor_updates = 0
@@ -100,33 +101,34 @@ class AWACLearner:
             "latent": latent,
         }
 
-    def _features(self, state: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():  # cached observation features: the critic never trains the encoder
-            return self.agent.model.pooled(self.agent.model.encode(Observation(state=state)))
-
     # -- updates ----------------------------------------------------------------------------
     def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
         """One critic update and, when `actor`, one actor update on the same minibatch."""
         b = self._tensors(batch)
         cfg = self.cfg.loss
-        feat, feat_next = self._features(b["state"]), self._features(b["next_state"])
+        n = b["state"].shape[0]
+        model = self.agent.model
         with torch.no_grad():
-            v_next = self.target.v(feat_next, b["next_state"])
+            # the observation features of o_t and o_{t+C} in one encoder call (cached features: the
+            # critic never trains the encoder), then the target's embedding of both in one product
+            states = torch.cat([b["state"], b["next_state"]])
+            inputs = torch.cat([model.pooled(model.encode(Observation(state=states))), states], dim=-1)
+            target_embedding = self.target.embed(inputs)
+            v_next = self.target.value_of(target_embedding[n:])
             y = q_target(b["rewards"], b["steps"], b["terminal"], v_next, cfg.gamma)
-            tq1, tq2 = self.target.q(feat, b["state"], b["action"])
-            q_min = torch.minimum(tq1, tq2)
-        q1, q2 = self.critic.q(feat, b["state"], b["action"])
-        v = self.critic.v(feat, b["state"])
-        terms = critic_losses(q1, q2, v, q_min, y, cfg)
+            q_min = self.target.twin_q(target_embedding[:n], b["action"]).amin(dim=-1)
+        embedding = self.critic.embed(inputs[:n])  # one trunk pass for V and both Q heads
+        q = self.critic.twin_q(embedding, b["action"])
+        v = self.critic.value_of(embedding)
+        terms = critic_losses(q[:, 0], q[:, 1], v, q_min, y, cfg)
         self.critic_opt.zero_grad(set_to_none=True)
         (terms.loss_q + terms.loss_v).backward()
-        critic_norm = torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.grad_clip)
+        critic_norm = torch.nn.utils.clip_grad_norm_(self._critic_params, self.cfg.grad_clip, foreach=True)
         self.critic_opt.step()
         polyak_update(self.target, self.critic, cfg.tau_target)
         self.critic_updates += 1
-        out = {"loss_q": terms.loss_q.detach().item(), "loss_v": terms.loss_v.detach().item(),
-               "critic_grad_norm": float(critic_norm),
-               **{k: float(v) for k, v in terms.diagnostics.items()}}  # fmt: skip
+        out = {"loss_q": terms.loss_q.item(), "loss_v": terms.loss_v.item(), "critic_grad_norm": critic_norm.item(),
+               **{k: x.item() for k, x in terms.diagnostics.items()}}  # fmt: skip
         if actor:
             out.update(self._actor_step(b, q_min - v.detach()))
         return out
