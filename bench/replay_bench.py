@@ -9,15 +9,19 @@ per-record msgpack layout (loaded from a git commit and measured in the same run
              body of bench/serve_latency.py; the server on one core and the client on the other), the
              current tree and the baseline commit's tree (`git archive`), alternating
   awac       critic updates/s of the learner loop `update(sampler.sample(256))` with the old and the
-             new sampler in alternating rounds; the update alone on cached minibatches; critic + actor
+             new sampler in alternating rounds; the update alone on cached minibatches, against the
+             update of --update-baseline's structrl/learners/awac.py in alternating rounds (wall-clock
+             and CPU-time ratios); critic + actor
   images     two cameras (obs_images/<camera> and next_obs_images/<camera>: four images per
              transition) at 64x64 and 224x224, PNG and JPEG quality 90: bytes per transition in Redis,
              encode and decode time per image, ingest/s, sample 256 p50 / p99 with 1 and 2 decode
              threads; frames rendered by ManiSkill (PickCube-v1, the base camera and the render camera)
-             or, with --images synthetic, drawn
+             or, with --images synthetic, drawn; at 64x64 the learner loop draw(256) + critic update
+             with serial draws and with PrefetchSampler (the next draw decoded during the update):
+             how long each update waited for its rows
 
-Usage: python bench/replay_bench.py [--baseline 6b62a7a] [--transitions 20000] [--sections state,http,awac,images]
-       [--images maniskill|synthetic] [--out FILE]
+Usage: python bench/replay_bench.py [--baseline 6b62a7a] [--update-baseline 375a81a] [--transitions 20000]
+       [--sections state,http,awac,images] [--images maniskill|synthetic] [--image-loop-updates 60] [--out FILE]
 The machine's load average and CPU steal over the run are reported with the figures.
 """
 
@@ -173,38 +177,64 @@ def http_section(trees: dict, redis_url: str, ckpt: str, args, rng) -> dict:
     return {name: {"ingest_per_s": float(np.median(r)), "rounds": r} for name, r in rates.items()}
 
 
-def awac_section(impls: dict, client, ckpt: str, args, rng) -> dict:
+def _baseline_learner(tree: Path):
+    """The baseline's structrl/learners/awac.py as a module beside the current package: its update
+    (features per observation, `ChunkCritic.q` and `.v` term by term) on the current critic module."""
+    spec = importlib.util.spec_from_file_location("awac_learner_baseline", tree / "structrl/learners/awac.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # its dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def awac_section(impls: dict, client, ckpt: str, args, rng, tree: Path) -> dict:
     import torch
 
     from structrl.agent import ExplorationSpec
     from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 
-    learner = AWACLearner(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig())
+    def make(cls):
+        torch.manual_seed(0)
+        return cls(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig())
+
+    learner = make(AWACLearner)
+    baseline = make(_baseline_learner(tree).AWACLearner)
     samplers = {name: _fill(impl, client, f"a-{name}", args.transitions, rng, ids=False)[2]
                 for name, impl in impls.items()}  # fmt: skip
     cached = [samplers["new"].sample(256, rng) for _ in range(8)]
     for b in cached[:3]:
         learner.update(b, actor=False)
+        baseline.update(b, actor=False)
     loop = {name: [] for name in impls}
-    alone = []
-    for _ in range(args.rounds):
+    alone = {"new": [], "baseline": []}
+    cpu = {"new": [], "baseline": []}  # updates per second of the process's CPU time: less sensitive to load
+    for rnd in range(args.rounds):
         for name, s in samplers.items():
             t0 = time.perf_counter()
             for _ in range(args.updates):
                 learner.update(s.sample(256, rng), actor=False)
             loop[name].append(args.updates / (time.perf_counter() - t0))
-        t0 = time.perf_counter()
-        for i in range(args.updates):
-            learner.update(cached[i % len(cached)], actor=False)
-        alone.append(args.updates / (time.perf_counter() - t0))
+        pair = (("new", learner), ("baseline", baseline))
+        for name, lrn in pair if rnd % 2 == 0 else pair[::-1]:
+            t0, c0 = time.perf_counter(), time.process_time()
+            for i in range(args.updates):
+                lrn.update(cached[i % len(cached)], actor=False)
+            alone[name].append(args.updates / (time.perf_counter() - t0))
+            cpu[name].append(args.updates / (time.process_time() - c0))
     t0 = time.perf_counter()
     n_actor = max(10, args.updates // 4)
     for _ in range(n_actor):
         learner.update(samplers["new"].sample(256, rng), actor=True)
     out = {f"loop_{name}_critic_updates_per_s": float(np.median(r)) for name, r in loop.items()}
-    out |= {"update_alone_critic_updates_per_s": float(np.median(alone)), "torch_threads": torch.get_num_threads(),
+    ratio = [n / b for n, b in zip(alone["new"], alone["baseline"], strict=True)]
+    out |= {"update_alone_critic_updates_per_s": float(np.median(alone["new"])),
+            "update_alone_baseline_critic_updates_per_s": float(np.median(alone["baseline"])),
+            "update_alone_ratio_median": float(np.median(ratio)),
+            "update_alone_cpu_ratio_median": float(np.median([n / b for n, b in zip(cpu["new"], cpu["baseline"],
+                                                                                     strict=True)])),
+            "update_baseline": args.update_baseline, "torch_threads": torch.get_num_threads(),
             "loop_new_critic_actor_updates_per_s": n_actor / (time.perf_counter() - t0),
-            "rounds": {"loop": loop, "alone": alone}}  # fmt: skip
+            "rounds": {"loop": loop, "alone": alone, "alone_cpu": cpu}}  # fmt: skip
     return out
 
 
@@ -232,9 +262,44 @@ def _frames(kind: str, size: int, n: int, rng) -> dict[str, np.ndarray]:
     return {k: np.stack(v).astype(np.uint8) for k, v in out.items()}
 
 
-def images_section(client, args, rng) -> dict:
-    from services.store import ImageCodec, MixedSampler, ReplayBuffer
+def _loop_waits(client, name: str, n: int, learner, update_batch: dict, args, rng) -> dict:
+    """The learner loop `draw(256)` then `update` (a state minibatch, 1 critic update) on 2 decode
+    threads, serial draws against PrefetchSampler in alternating rounds: how long each update
+    waited for its rows, p50 / p99, and the loop's critic updates/s."""
+    from services.store import MixedSampler, ReplayBuffer
+    from services.store.replay import PrefetchSampler
 
+    waits: dict[str, list] = {"serial": [], "prefetch": []}
+    rates: dict[str, list] = {"serial": [], "prefetch": []}
+    for rnd in range(args.rounds):
+        for mode in ("serial", "prefetch") if rnd % 2 == 0 else ("prefetch", "serial"):
+            sampler = MixedSampler(*(ReplayBuffer(client, f"{name}-{part}", capacity=n, decode_threads=2)
+                                     for part in ("online", "demo")))  # fmt: skip
+            draw_rng = np.random.default_rng(int(rng.integers(1 << 30)))
+            prefetch = PrefetchSampler(sampler, 256, draw_rng) if mode == "prefetch" else None
+            draw = prefetch.draw if prefetch else lambda s=sampler, r=draw_rng: s.draw(256, r)
+            draw()
+            learner.update(update_batch, actor=False)
+            t_loop = time.perf_counter()
+            for _ in range(args.image_loop_updates):
+                t0 = time.perf_counter()
+                draw()
+                waits[mode].append(time.perf_counter() - t0)
+                learner.update(update_batch, actor=False)
+            rates[mode].append(args.image_loop_updates / (time.perf_counter() - t_loop))
+            if prefetch:
+                prefetch.close()
+    return {f"loop_wait256_{m}": _pct(w) | {"critic_updates_per_s": float(np.median(rates[m]))}
+            for m, w in waits.items()}  # fmt: skip
+
+
+def images_section(client, args, rng, ckpt: str) -> dict:
+    from services.store import ImageCodec, MixedSampler, ReplayBuffer
+    from structrl.agent import ExplorationSpec
+    from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
+
+    learner = AWACLearner(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig())
+    update_batch = _rows(rng, 256)
     out: dict = {}
     for size in (64, 224):
         frames = _frames(args.images, size, 64, rng)
@@ -284,6 +349,8 @@ def images_section(client, args, rng) -> dict:
                         sampler.sample(256, rng)
                         lat.append(time.perf_counter() - t0)
                     res[f"sample256_threads{threads}"] = _pct(lat)
+                if size == 64 and args.image_loop_updates:
+                    res |= _loop_waits(client, name, n, learner, update_batch, args, rng)
                 out[key] = res
                 online.clear()
                 demo.clear()
@@ -293,6 +360,7 @@ def images_section(client, args, rng) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--baseline", default="6b62a7a", help="the commit whose replay is the old path")
+    ap.add_argument("--update-baseline", default="375a81a", help="the commit whose AWAC update is the old one")
     ap.add_argument("--transitions", type=int, default=20_000)
     ap.add_argument("--draws", type=int, default=600)
     ap.add_argument("--rounds", type=int, default=3)
@@ -303,6 +371,12 @@ def main() -> None:
     ap.add_argument("--image-transitions", type=int, default=1024)
     ap.add_argument("--image-draws", type=int, default=200)
     ap.add_argument("--image-seconds", type=float, default=15.0, help="per configuration: at least 10 draws")
+    ap.add_argument(
+        "--image-loop-updates",
+        type=int,
+        default=60,
+        help="64x64: draw + update loop per round, serial and prefetched (0: skip)",
+    )
     ap.add_argument("--sections", default="state,http,awac,images")
     ap.add_argument("--out")
     args = ap.parse_args()
@@ -331,9 +405,11 @@ def main() -> None:
         if "http" in sections:
             result["http"] = http_section({"old": tree, "new": ROOT}, url, ckpt, args, rng)
         if "awac" in sections:
-            result["awac"] = awac_section(impls, client, ckpt, args, rng)
+            update_tree = tree if args.update_baseline == args.baseline else _baseline_tree(
+                args.update_baseline, Path(tmp) / "update-baseline")  # fmt: skip
+            result["awac"] = awac_section(impls, client, ckpt, args, rng, update_tree)
         if "images" in sections:
-            result["images"] = images_section(client, args, rng)
+            result["images"] = images_section(client, args, rng, ckpt)
     total1, steal1 = _cpu_times()
     result["machine"] = {"loadavg_start": load0, "loadavg_end": os.getloadavg(), "wall_s": time.time() - t_start,
                          "steal_pct": 100 * (steal1 - steal0) / max(total1 - total0, 1)}  # fmt: skip

@@ -34,6 +34,7 @@ from services.metrics import AWAC_GAUGES, AWACMetrics
 from services.store import MixedSampler, ReplayBuffer
 from services.store.memory import redis_memory
 from services.store.rate_limit import RateLimit, RateLimiter, RateState
+from services.store.replay import PrefetchSampler
 from structrl.agent import ExplorationSpec
 from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 
@@ -55,6 +56,9 @@ class AWACLearnerConfig:
     keep_versions: int | None = 20  # versions kept in the weight store; None: every one
     min_transitions: int = 32  # transitions (online + demo) before the first update
     memory_every_s: float = 5.0  # how often the replay and Redis memory gauges are read
+    # draw the next minibatch on a background thread during each update (PrefetchSampler): the
+    # same rows, each drawn one update earlier; for image buffers, whose draws are decode-bound
+    prefetch: bool = False
     device: str = "auto"
     seed: int = 0
     metrics_port: int | None = 0  # 0: a free port; None: no metrics endpoint
@@ -90,6 +94,7 @@ class AWACService(ScaffoldedService):
         self.scaffold.restore(self.learner)
         if self.scaffold.resume is not None:  # a fresh stream: not the rows the first run drew
             self.rng = np.random.default_rng([cfg.seed, self.learner.critic_updates])
+        self.prefetch = PrefetchSampler(self.sampler, cfg.batch_size, self.rng) if cfg.prefetch else None
         # the server acts with exactly the learner's weights from the start, also where the store
         # holds versions this learner did not make (no checkpoint of them to resume from)
         self.publish()
@@ -121,8 +126,8 @@ class AWACService(ScaffoldedService):
             self.rng.bit_generator.state = start
             return self.sampler.draw(self.cfg.batch_size, self.rng)
 
-        t0 = time.perf_counter()
-        got = self.redis(draw)
+        t0 = time.perf_counter()  # with prefetching: how long the update waited for its rows
+        got = self.redis(draw if self.prefetch is None else self.prefetch.draw)
         self.metrics.sample_seconds.observe(time.perf_counter() - t0)
         self._inserts = got.inserts
         return got.batch

@@ -18,7 +18,8 @@ command), so a draw is one round trip plus one when the buffers grew, and the ro
 by numpy from the copy. Redis stays the only durable state: a restarted sampler reads the
 blocks again. Buffers with images are drawn with one MGET of the chosen slots' values (record
 and images together, so the two always belong to one transition). A draw repeated with the
-same generator state and the same stored transitions returns the same rows.
+same generator state and the same stored transitions returns the same rows. `PrefetchSampler`
+makes the same draws, each on a background thread while the caller works on the one before.
 
 Memory: a write that would take Redis past its `maxmemory` (used_memory + what the write adds:
 new blocks, values, ids) is refused with an `OOM` error before anything is written and raises
@@ -32,6 +33,7 @@ prefix, so they target a standalone (or replicated) Redis, not Redis Cluster.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -424,4 +426,45 @@ class MixedSampler:
         return self.draw(n, rng).batch
 
 
-__all__ = ["Draw", "MixedSampler", "ReplayBuffer", "ReplayMemory", "ReplayMemoryError"]
+class PrefetchSampler:
+    """The draws of `sampler.draw(n, rng)` called again and again, each made on a background thread
+    while the caller works on the one before (an image draw is decode-bound, and OpenCV and the
+    Redis socket release the GIL, so the next draw's decode overlaps the learner's update).
+
+    `draw()` returns exactly what the serial loop would: the same generator stream, so the same
+    rows of the same stored transitions. A draw sees the buffers as they were when it started,
+    at the previous `draw()` call. A draw that fails (Redis unreachable) puts the generator back
+    where it was before it, and the next `draw()` makes it again in the caller's thread, so a
+    retried draw repeats the same rows. One draw runs at a time; while this object lives nothing
+    else may use `rng` or draw from the sampler.
+    """
+
+    def __init__(self, sampler: MixedSampler, n: int, rng: np.random.Generator) -> None:
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        self.sampler, self.n, self.rng = sampler, n, rng
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="replay-prefetch")
+        self._pending: Future | None = None
+
+    def _draw(self) -> Draw:
+        start = self.rng.bit_generator.state
+        try:
+            return self.sampler.draw(self.n, self.rng)
+        except BaseException:
+            self.rng.bit_generator.state = start
+            raise
+
+    def draw(self) -> Draw:
+        """This minibatch (drawn in the background since the last call, or now), and the next one started."""
+        pending, self._pending = self._pending, None
+        got = self._draw() if pending is None else pending.result()
+        self._pending = self._pool.submit(self._draw)
+        return got
+
+    def close(self) -> None:
+        """Wait for the draw in flight (its rows are dropped) and stop the thread."""
+        self._pool.shutdown(wait=True)
+        self._pending = None
+
+
+__all__ = ["Draw", "MixedSampler", "PrefetchSampler", "ReplayBuffer", "ReplayMemory", "ReplayMemoryError"]

@@ -144,3 +144,25 @@ def test_the_service_follows_the_utd_ratio_publishes_and_resumes_after_a_restart
         assert torch.equal(va, vb), k
     online.add(_transitions(rng, 10))
     assert again.due_updates() == 5
+
+
+def test_a_prefetching_service_makes_the_same_updates_as_a_serial_one(checkpoint, tmp_path, redis_client):
+    rng = np.random.default_rng(3)
+    rows = _transitions(rng, 96)
+    ReplayBuffer(redis_client, "q-online", capacity=500).add(rows)
+    ReplayBuffer(redis_client, "q-demo", capacity=500).add({k: v[:16] for k, v in rows.items()})
+    learners = []
+    for prefetch in (False, True):
+        cfg = _cfg(tmp_path / f"prefetch-{prefetch}", checkpoint, prefetch=prefetch)
+        torch.manual_seed(0)  # the same critic to start from
+        service = AWACService(cfg, client=redis_client, run_id=f"q{int(prefetch)}", replay="q", capacity=500)
+        assert service.run(max_updates=8) == 8
+        learners.append(service.learner)
+        if service.prefetch is not None:
+            service.prefetch.close()
+    for (k, va), vb in zip(learners[0].critic.state_dict().items(), learners[1].critic.state_dict().values(),
+                           strict=True):  # fmt: skip
+        assert torch.equal(va, vb), k
+    for (k, va), vb in zip(learners[0].agent.state_dict().items(), learners[1].agent.state_dict().values(),
+                           strict=True):  # fmt: skip
+        assert torch.equal(va, vb), k

@@ -31,6 +31,7 @@ from services.store import (
 from services.store.images import ImageCoder, image_camera
 from services.store.local_redis import free_port
 from services.store.memory import parse_bytes, redis_memory
+from services.store.replay import PrefetchSampler
 from services.store.replay_layout import BLOCK_BYTES
 from services.store.retry import Backoff, RedisRetry
 from services.store.serialize import RecordLayout
@@ -418,6 +419,54 @@ def test_image_transitions_round_trip_with_their_records_through_mixed_draws(red
     redis_client.set(key, value[:-10])
     with pytest.raises(SerializationError, match="length header"):
         reader_online.rows([0])
+
+
+def _same_draw(got, want) -> None:
+    assert (got.rows, got.inserts) == (want.rows, want.inserts)
+    assert got.batch.keys() == want.batch.keys()
+    for k, v in want.batch.items():
+        np.testing.assert_array_equal(got.batch[k], v, err_msg=k)
+
+
+def test_prefetched_draws_on_two_decode_threads_equal_the_serial_draws_and_a_failed_draw_is_redrawn(redis_client):
+    rng = np.random.default_rng(4)
+    codecs = {"base": ImageCodec("png"), "wrist": ImageCodec("jpeg", 90)}
+    online = ReplayBuffer(redis_client, "p-online", capacity=16, image_codecs=codecs)
+    demo = ReplayBuffer(redis_client, "p-demo", capacity=16, image_codecs=codecs)
+    online.add(_image_rows(list(range(16)), 64, rng))
+    demo.add(_image_rows(list(range(100, 106)), 64, rng))
+    states = [ReplayBuffer(redis_client, f"p-state-{part}", capacity=64) for part in ("online", "demo")]
+    states[0].add(_rows(list(range(50))))
+    states[1].add(_rows(list(range(200, 210))))
+
+    def sampler(threads: int, prefix: str = "p") -> MixedSampler:
+        return MixedSampler(*(ReplayBuffer(redis_client, f"{prefix}-{part}", capacity=64 if prefix != "p" else 16,
+                                           decode_threads=threads) for part in ("online", "demo")))  # fmt: skip
+
+    for prefix in ("p", "p-state"):
+        serial_sampler, serial_rng = sampler(1, prefix), np.random.default_rng(7)
+        want = [serial_sampler.draw(48, serial_rng) for _ in range(5)]
+        prefetch = PrefetchSampler(sampler(2, prefix), 48, np.random.default_rng(7))
+        got = [prefetch.draw() for _ in range(5)]
+        prefetch.close()
+        for g, w in zip(got, want, strict=True):
+            _same_draw(g, w)
+    # a draw that fails (every stored value corrupt) leaves the generator as it was: once the
+    # values are back, the next draw is the one the serial loop makes first, then the second
+    keys = [f"structrl:replay:p-{part}:slot:{i}" for part, n in (("online", 16), ("demo", 6)) for i in range(n)]
+    values = redis_client.mget(keys)
+    serial_rng = np.random.default_rng(9)
+    want = [sampler(1).draw(48, serial_rng) for _ in range(2)]
+    prefetch = PrefetchSampler(sampler(2), 48, np.random.default_rng(9))
+    redis_client.mset({k: v[:-10] for k, v in zip(keys, values, strict=True)})
+    with pytest.raises(SerializationError):
+        prefetch.draw()
+    redis_client.mset(dict(zip(keys, values, strict=True)))
+    for w in want:
+        _same_draw(prefetch.draw(), w)
+    prefetch.close()
+    with pytest.raises(ValueError, match="n must be"):
+        PrefetchSampler(sampler(1), 0, rng)
 
 
 # -- durability -------------------------------------------------------------------------------
