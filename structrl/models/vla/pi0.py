@@ -1,7 +1,7 @@
 """pi0 / pi0.5 behind the flow-model contract (model families "pi0" and "pi05").
 
 - `encode(obs)`: the prefix, every camera's SigLIP tokens (projected to the VLM width) then the
-  prompt's token embeddings (pi0.5: the discretised state written into the prompt), through the
+  prompt's token embeddings (pi0.5: the task's state dims, unpadded, discretised into the prompt), through the
   PaliGemma Gemma once; returns a `PrefixContext` (per-layer keys and values, the prefix mask,
   pi0's padded state, and the features a value head reads).
 - `velocity(x_t, t, ctx)`: the action expert over the suffix, attending to the cached prefix at
@@ -266,7 +266,9 @@ class Pi0Flow(FlowModel):
         embeds = [pg.multi_modal_projector(pg.vision_tower(pixel_values=x.to(pixels)).last_hidden_state)
                   for x in images]  # fmt: skip
         c = self.config
-        states = state.detach().cpu().numpy() if c.pi05 else None
+        # pi0.5 writes the task's state dims into the prompt, before padding (openpi's TokenizePrompt
+        # runs before PadStatesAndActions; LeRobot's Pi05PrepareStateTokenizerProcessorStep likewise)
+        states = state[:, : c.state_dim].detach().cpu().numpy() if c.pi05 else None
         tokens, token_mask = tokenize_prompts(self.tokenizer, self._prompts(obs, b), c.max_token_len, states=states,
                                               bins=c.state_bins, device=state.device)  # fmt: skip
         # pi0 scales its language embeddings by sqrt(width); written out here because transformers'

@@ -11,13 +11,19 @@ token budget is an error here (openpi truncates with a warning), so a request ca
 Tokenizers (`make_tokenizer`, from the config's JSON spec):
 - {"kind": "words", "words": [...]}: a word-level vocabulary (the tiny presets'; built from the
   instruction strings by `word_vocabulary`). A word outside it is an error naming the word.
+- {"kind": "tokenizer_json", "path": ..., "bos": "<bos>", "sha256": ...}: a local `tokenizer.json`
+  (the `tokenizers` library's file, as PaliGemma's fast tokenizer ships; `import-checkpoint` copies
+  it into the checkpoint), read with `tokenizers` directly: nothing is looked up on a hub. Its ids
+  are taken without special tokens; BOS is the token named `bos`. A SentencePiece `.model` file
+  (openpi's) is not read: sentencepiece is not a dependency.
 """
 
 from __future__ import annotations
 
 import re
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import ClassVar, Protocol
 
 import numpy as np
@@ -80,12 +86,68 @@ def word_vocabulary(instructions: Iterable[str], *, pi05: bool, bins: int = 256)
     return tuple(dict.fromkeys(words))  # first occurrence order, no duplicates
 
 
+@dataclass(frozen=True)
+class JsonTokenizer:
+    """A `tokenizer.json` file read with the `tokenizers` library (no hub, no network).
+
+    `sha256`, when given, must match the file (a checkpoint records the copy it was written with).
+    A piece the tokenizer maps to its unknown token is an error naming the piece.
+    """
+
+    path: str
+    bos: str = "<bos>"
+    sha256: str | None = None
+    bos_id: int = field(init=False)
+    vocab_size: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        from tokenizers import Tokenizer as _Tokenizer  # a dependency of transformers
+
+        from structrl.data.io import sha256_file
+
+        file = Path(self.path)
+        if not file.is_file():
+            raise ValueError(f"Pi0Config.tokenizer.path: {file} is not a file")
+        if self.sha256 is not None and sha256_file(file) != self.sha256:
+            raise ValueError(f"Pi0Config.tokenizer.path: {file} does not match the checkpoint's sha256")
+        try:
+            tok = _Tokenizer.from_file(str(file))
+        except Exception as e:  # tokenizers raises its own exception type for a malformed file
+            raise ValueError(f"Pi0Config.tokenizer.path: {file} is not a tokenizer.json file: {e}") from None
+        bos_id = tok.token_to_id(self.bos)
+        if bos_id is None:
+            raise ValueError(f"Pi0Config.tokenizer.bos: {file} has no token {self.bos!r}")
+        unk = getattr(tok.model, "unk_token", None)
+        object.__setattr__(self, "_tok", tok)
+        object.__setattr__(self, "_unk_id", None if unk is None else tok.token_to_id(unk))
+        object.__setattr__(self, "bos_id", bos_id)
+        object.__setattr__(self, "vocab_size", tok.get_vocab_size(with_added_tokens=True))
+
+    def encode(self, text: str) -> list[int]:
+        try:
+            enc = self._tok.encode(text, add_special_tokens=False)  # type: ignore[attr-defined]
+        except Exception as e:
+            raise ValueError(f"prompt {text!r} cannot be encoded by the tokenizer: {e}") from None
+        unk = self._unk_id  # type: ignore[attr-defined]
+        if unk is not None and unk in enc.ids:
+            piece = enc.tokens[enc.ids.index(unk)]
+            raise ValueError(f"prompt piece {piece!r} is not in the tokenizer's vocabulary")
+        return list(enc.ids)
+
+    def spec(self) -> dict:
+        return {"kind": "tokenizer_json", "path": self.path, "bos": self.bos, "sha256": self.sha256}
+
+
 def make_tokenizer(spec: dict) -> Tokenizer:
     """The tokenizer a config's JSON spec names."""
     kind = spec.get("kind")
     if kind == "words":
         return WordTokenizer(tuple(spec.get("words", ())))
-    raise ValueError(f"Pi0Config.tokenizer: unknown tokenizer kind {kind!r}; known: words")
+    if kind == "tokenizer_json":
+        if "path" not in spec:
+            raise ValueError("Pi0Config.tokenizer: a tokenizer_json spec needs a path")
+        return JsonTokenizer(str(spec["path"]), bos=spec.get("bos", "<bos>"), sha256=spec.get("sha256"))
+    raise ValueError(f"Pi0Config.tokenizer: unknown tokenizer kind {kind!r}; known: words, tokenizer_json")
 
 
 def clean_prompt(prompt: str) -> str:
