@@ -5,6 +5,7 @@ flags; tyro builds each subcommand's parser and help from it:
 
   demos, sft, eval, dilution     demonstrations, few-shot SFT, evaluation, the dilution study
   train, sweep, plot, quickstart PPO fine-tuning with Ray and Redis, grids of runs, learning curves, all in a row
+  import-checkpoint              a pi0 / pi0.5 checkpoint from openpi or LeRobot as ours
   serve, client-demo, robot-sim  the inference server, and two clients that drive episodes through it
   awac                           the off-policy AWAC learner on a robot's transitions
   stack up|down|status|restart   redis, the AWAC learner, the inference server and Prometheus as native processes
@@ -39,6 +40,8 @@ from tyro.extras import SubcommandApp
 
 from services import awac_run, client_demo, robot_sim, stack, sweep
 from services import train as ppo_train
+from services.import_checkpoint import ImportCheckpointConfig
+from services.import_checkpoint import run_import_checkpoint as import_peer_checkpoint
 from services.inference.config import ServeConfig
 from services.plot import plot_heatmap, plot_runs
 from services.process import Stopped, stop_on_signals
@@ -377,6 +380,11 @@ def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
     return report
 
 
+def run_import_checkpoint(cfg: Flags[ImportCheckpointConfig]) -> Path:
+    """Import a pi0 / pi0.5 checkpoint written by openpi (PyTorch) or LeRobot as a StructRL checkpoint."""
+    return import_peer_checkpoint(cfg)
+
+
 # ---------------------------------------------------------------------------- serving and the robot side
 def run_serve(cfg: Flags[ServeConfig]) -> None:
     """Serve a policy over HTTP (POST /act, POST /transitions, /metrics); follows a run's weights."""
@@ -440,6 +448,7 @@ def app() -> SubcommandApp:
     root = SubcommandApp()
     for name, fn in (("demos", run_demos), ("sft", run_sft), ("eval", run_eval), ("dilution", run_dilution),
                      ("train", run_train), ("sweep", run_sweep), ("plot", run_plot), ("quickstart", run_quickstart),
+                     ("import-checkpoint", run_import_checkpoint),
                      ("serve", run_serve), ("client-demo", run_client_demo), ("robot-sim", run_robot_sim),
                      ("awac", run_awac)):  # fmt: skip
         root.command(fn, name=name)

@@ -12,8 +12,8 @@ import tyro
 from services.awac_run import AWACOptions
 
 STRUCTRL = Path(sys.executable).parent / "structrl"  # the console script of this environment
-SUBCOMMANDS = ("demos", "sft", "eval", "dilution", "train", "sweep", "plot", "quickstart", "serve", "client-demo",
-               "robot-sim", "awac", "stack")  # fmt: skip
+SUBCOMMANDS = ("demos", "sft", "eval", "dilution", "train", "sweep", "plot", "quickstart", "import-checkpoint",
+               "serve", "client-demo", "robot-sim", "awac", "stack")  # fmt: skip
 
 
 def _structrl(*args: str, **env: str) -> subprocess.CompletedProcess:
