@@ -51,6 +51,8 @@ class AWACOptions:
     critic_lr: float = AWACUpdateConfig.critic_lr
     gamma: float = AWACConfig.gamma
     device: str = AWACLearnerConfig.device
+    # draw the next minibatch during each update (same rows, one update earlier): for image replays
+    prefetch: bool = AWACLearnerConfig.prefetch
     torch_threads: int = 1
     seed: int = AWACLearnerConfig.seed
     log_every: int = 50
@@ -138,7 +140,7 @@ def _start(cmd: AWACRunConfig) -> AWACService:
         awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr),
         batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, publish_every=cmd.publish_every,
         checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions, device=cmd.device, seed=cmd.seed,
-        metrics_port=cmd.metrics_port,
+        metrics_port=cmd.metrics_port, prefetch=cmd.prefetch,
     )  # fmt: skip
     # every Redis operation of the service rides out an outage on its own (RedisRetry)
     service = AWACService(

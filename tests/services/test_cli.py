@@ -67,9 +67,9 @@ def test_stack_subcommands_take_only_their_own_flags():
 def test_awac_options_pass_through_the_learner_command_line():
     """`structrl stack up` starts the learner with `AWACOptions.to_argv()`; the awac parser reads the
     same options back, and only the ones set away from their defaults are on the command line."""
-    opts = AWACOptions(sigma=0.2, actor_lr=1e-4, keep_versions=None, batch_size=16, method="gaussian")
+    opts = AWACOptions(sigma=0.2, actor_lr=1e-4, keep_versions=None, batch_size=16, method="gaussian", prefetch=True)
     argv = opts.to_argv()
     assert argv == ["--method", "gaussian", "--sigma", "0.2", "--batch-size", "16", "--keep-versions", "None",
-                    "--actor-lr", "0.0001"]  # fmt: skip
+                    "--actor-lr", "0.0001", "--prefetch"]  # fmt: skip
     assert tyro.cli(AWACOptions, args=argv) == opts
     assert AWACOptions().to_argv() == []
