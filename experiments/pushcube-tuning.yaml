@@ -2,8 +2,7 @@
 # ablation a is the sigma axis), one seed per cell, the same 50k-env-step budget for every cell,
 # from the README's 10-demo SFT checkpoint. Each method's cell is picked by held-out success
 # (50 episodes from seed 300000, disjoint from the training-time evaluation seeds 100000+).
-# actor lr 1e-4 is run at sigma 0.1 only (both methods fell to 0-4 % there), sigma 0.2 at the
-# default actor lr 5e-6 only.
+# actor lr 1e-4 is run at sigma 0.1 only: both methods fell to 0-4 % there.
 #   structrl sweep --spec experiments/pushcube-tuning.yaml
 name: pushcube-tuning
 checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
@@ -13,9 +12,7 @@ seeds: [0]
 arms:
   - {method: gaussian, ppo.actor_lr: 1.0e-4, sigma: 0.1}
   - {method: structrl, ppo.actor_lr: 1.0e-4, sigma: 0.1}
-  - {method: gaussian, sigma: 0.2, ppo.actor_lr: 5.0e-6}
-  - {method: structrl, sigma: 0.2, ppo.actor_lr: 5.0e-6}
 grid:  # the last key varies fastest: both methods at each cell in turn
-  sigma: [0.05, 0.1]
+  sigma: [0.05, 0.1, 0.2]
   ppo.actor_lr: [2.0e-5, 5.0e-6]
   method: [gaussian, structrl]

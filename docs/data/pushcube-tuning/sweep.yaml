@@ -2,7 +2,7 @@
 # ablation a is the sigma axis), one seed per cell, the same 50k-env-step budget for every cell,
 # from the README's 10-demo SFT checkpoint. Each method's cell is picked by held-out success
 # (50 episodes from seed 300000, disjoint from the training-time evaluation seeds 100000+).
-# actor lr 1e-4 is run at sigma 0.1 only: both methods fell to 0 % there (docs/RESULTS.md).
+# actor lr 1e-4 is run at sigma 0.1 only: both methods fell to 0-4 % there.
 #   structrl sweep --spec experiments/pushcube-tuning.yaml
 name: pushcube-tuning
 checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
