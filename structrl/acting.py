@@ -48,16 +48,39 @@ class EulerODE:
                        log_prob=torch.zeros(b, device=ctx.device), sigma=torch.zeros_like(x0))  # fmt: skip
 
 
-def model_input(stats: NormStats, obs: dict[str, np.ndarray], device: torch.device | str) -> Observation:
-    """A numpy env observation ([N, S] state, optional [N, H, W, 3] uint8 rgb) as model input."""
+def model_input(stats: NormStats, obs: dict, device: torch.device | str) -> Observation:
+    """A numpy observation batch as model input: "state" [N, S] (normalised here), and optionally
+    "rgb" [N, H, W, 3] uint8 (the small decoder's one image), "images" {camera: [N, H, W, 3]
+    uint8} (a VLA's cameras) and "prompt" (one string for the batch, or [N] strings), the keys
+    `ChunkedEnv` observes in rgb mode. Images pass through unresized: the model family's one
+    preprocessing function (`structrl.models.vla.preprocess_images`) resizes them."""
     state = obs["state"]
     if state.shape[-1] != stats.obs_dim:
         raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {stats.obs_dim}")
-    rgb = obs.get("rgb")
+    rgb, images = obs.get("rgb"), obs.get("images")
+    if images is not None:
+        images = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in images.items()}
     return Observation(
         state=torch.from_numpy(stats.normalize_obs(state)).to(device),
         rgb=None if rgb is None else torch.from_numpy(rgb).to(device),
+        images=images,
+        prompt=_prompt(obs.get("prompt")),
     )
+
+
+def _prompt(prompt) -> str | list[str] | None:
+    """One string, or a list of one string per row (from a list or an [N] string array)."""
+    if prompt is None or isinstance(prompt, str):
+        return prompt
+    if isinstance(prompt, np.ndarray):
+        if prompt.ndim == 0:
+            return str(prompt)
+        if prompt.ndim != 1 or prompt.dtype.kind not in "UO":
+            raise ValueError(f"obs.prompt must be a string or [N] strings, got an array {prompt.dtype} {prompt.shape}")
+    bad = [type(p).__name__ for p in prompt if not isinstance(p, str)]
+    if bad:
+        raise ValueError(f"obs.prompt must hold strings, got {bad[0]}")
+    return [str(p) for p in prompt]  # numpy's str_ as str
 
 
 @dataclass
@@ -83,12 +106,13 @@ def act(
     model: FlowModel,
     stats: NormStats,
     sampler: Sampler,
-    obs: dict[str, np.ndarray],
+    obs: dict,
     *,
     generator: Generator = None,
     explore: bool = True,
     device: torch.device | str = "cpu",
 ) -> Acted:
-    """encode -> sample -> unnormalise for a numpy observation batch (the caller sets grad mode)."""
+    """encode -> sample -> unnormalise for a numpy observation batch (`model_input`'s keys; the
+    caller sets grad mode)."""
     ctx = model.encode(model_input(stats, obs, device))
     return Acted(sampler.sample(model, ctx, generator, explore=explore), stats)

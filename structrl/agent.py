@@ -124,7 +124,7 @@ class Agent(nn.Module):
 
     @torch.no_grad()
     def act(
-        self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None, explore: bool = True
+        self, obs: dict, *, generator: torch.Generator | None = None, explore: bool = True
     ) -> tuple[np.ndarray, Sampled]:
         """(chunk [N, C, D] in env units, the Sampled record in the policy's action space), by the
         act path (`structrl.acting.act`) with this agent's scheme."""

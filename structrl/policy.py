@@ -32,12 +32,13 @@ class FlowPolicy:
         model = ckpt.build_model().to(device).eval()
         return cls(model=model, stats=ckpt.stats, config=ckpt.policy, device=torch.device(device))
 
-    def observation(self, obs: dict[str, np.ndarray]) -> Observation:
-        """Numpy env observation ([N, S] state, optional [N, H, W, 3] rgb) -> model input."""
+    def observation(self, obs: dict) -> Observation:
+        """Numpy observation batch (state; rgb or named images and a prompt: `acting.model_input`) ->
+        model input."""
         return model_input(self.stats, obs, self.device)
 
     @torch.inference_mode()
-    def act(self, obs: dict[str, np.ndarray], *, generator: torch.Generator | None = None) -> np.ndarray:
+    def act(self, obs: dict, *, generator: torch.Generator | None = None) -> np.ndarray:
         """Clean action chunk [N, C, D] in the env's action units."""
         ode = EulerODE(self.config.denoise_steps)
         return act(self.model, self.stats, ode, obs, generator=generator, explore=False, device=self.device).action

@@ -4,6 +4,16 @@ One `ChunkedEnv` owns `num_envs` ManiSkill sub-environments (1 on the CPU backen
 supports one env per process; many on the GPU backend). Every array crossing this boundary is
 numpy with a leading env axis: observations [N, obs_dim], chunks [N, C, D].
 
+RGB observations (`obs_mode="rgb"`): every requested sensor camera (`EnvSpec.cameras`: "base",
+ManiSkill's `base_camera`, which every supported task has; "hand", the Panda's wrist camera,
+which ManiSkill mounts only on its `panda_wristcam` robot, so asking for it selects that robot)
+rendered at `image_size` x `image_size` through the render backend (Mesa lavapipe on a machine
+without a GPU), plus the proprioceptive and task state. The observation is
+{"state": [N, S] float32, "images": {camera: [N, H, W, 3] uint8}, "rgb": the first camera's
+images (what the small decoder reads), "prompt": [N] str (the task's instruction,
+`structrl.envs.instructions`)}. Images are not resized here: the model family's one
+preprocessing function (`structrl.models.vla.preprocess_images`) takes them to its size.
+
 Seeding: every `reset` takes an explicit seed per sub-env. ManiSkill auto-resets without a seed
 draw from the process-wide torch RNG, so forked workers would replay the same initial states;
 we never rely on auto-reset and always pass seeds derived from (worker seed, episode index).
@@ -24,6 +34,7 @@ import numpy as np
 
 from structrl.envs.experts import PlugChargerGrasp
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX, ActionGroups, action_groups
+from structrl.envs.instructions import instruction
 
 # Tasks that need no downloaded assets and that we support and test, with the horizon used for
 # training and evaluation (motion-planned demos run 70-150 steps, longer than ManiSkill's
@@ -43,6 +54,9 @@ IN_HAND_START_TASKS = frozenset({"PlugCharger-v1"})
 # Bound on each attempt of the scripted pre-grasp (it takes 36 steps on average, 50 at most
 # over 400 seeds).
 PRE_GRASP_MAX_STEPS = 80
+# Our camera names -> ManiSkill's sensor names; "hand" exists on the wrist-camera Panda only.
+CAMERA_SENSORS: dict[str, str] = {"base": "base_camera", "hand": "hand_camera"}
+WRIST_CAMERA_ROBOT = "panda_wristcam"
 # How far (m) the charger is moved back towards the robot on each attempt, see `_start_in_hand`.
 PRE_GRASP_RETREATS = (0.0, 0.08)
 
@@ -58,6 +72,7 @@ class EnvSpec:
     backend: str = "auto"  # "auto" (GPU simulation when CUDA is present), "cpu" or "gpu"
     max_episode_steps: int | None = None  # None: the task's horizon from TASK_HORIZONS
     image_size: int = 64
+    cameras: tuple[str, ...] = ("base",)  # rgb mode: the sensor cameras rendered (CAMERA_SENSORS)
     reward_mode: str | None = None  # None: the task's default; else "sparse", "dense", "normalized_dense", "none"
     # Run every episode to the horizon instead of ending it at success. With a dense reward this
     # is what RL needs: ending at success would forfeit the (maximal) reward of the remaining
@@ -78,6 +93,17 @@ class EnvSpec:
             raise ValueError(f"unknown reward_mode {self.reward_mode!r}")
         if self.max_episode_steps is not None and self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps}")
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        unknown = [c for c in self.cameras if c not in CAMERA_SENSORS]
+        if unknown or not self.cameras or len(set(self.cameras)) != len(self.cameras):
+            raise ValueError(f"cameras must be distinct names from {sorted(CAMERA_SENSORS)}, got {list(self.cameras)}")
+        if self.image_size < 1:
+            raise ValueError(f"image_size must be >= 1, got {self.image_size}")
+
+    @property
+    def instruction(self) -> str:
+        """The task's instruction string (`structrl.envs.instructions.TASK_INSTRUCTIONS`)."""
+        return instruction(self.task)
 
     @property
     def horizon(self) -> int:
@@ -103,7 +129,7 @@ class EnvSpec:
 class ChunkResult:
     """Outcome of executing one chunk in each sub-env ([N] arrays unless noted)."""
 
-    obs: dict[str, np.ndarray]  # observation after the last executed step
+    obs: dict  # observation after the last executed step (`ChunkedEnv` docs: its keys)
     reward: np.ndarray  # summed over executed steps
     terminated: np.ndarray
     truncated: np.ndarray
@@ -142,6 +168,8 @@ def make_gym_env(spec: EnvSpec, *, render: bool = False, max_episode_steps: int 
         kwargs["render_backend"] = "none"
     if spec.obs_mode == "rgb":
         kwargs["sensor_configs"] = dict(width=spec.image_size, height=spec.image_size)
+        if "hand" in spec.cameras:
+            kwargs["robot_uids"] = WRIST_CAMERA_ROBOT
     env = gym.make(spec.task, **kwargs)
     if spec.obs_mode == "rgb":
         from mani_skill.utils.wrappers.flatten import FlattenRGBDObservationWrapper
@@ -154,6 +182,19 @@ def _np(x) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
     return np.asarray(x)
+
+
+def _copy_obs(obs: dict) -> dict:
+    return {k: _copy_obs(v) if isinstance(v, dict) else v.copy() for k, v in obs.items()}
+
+
+def _assign_rows(dst: dict, src: dict, rows: np.ndarray) -> None:
+    """dst[k][rows] = src[k][rows] for every array of an observation (nested: images)."""
+    for k, v in src.items():
+        if isinstance(v, dict):
+            _assign_rows(dst[k], v, rows)
+        else:
+            dst[k][rows] = v[rows]
 
 
 def _at_rest(state: dict) -> dict:
@@ -192,7 +233,12 @@ class ChunkedEnv:
         self.action_low = low.astype(np.float32)
         self.action_high = high.astype(np.float32)
         self.in_hand_start = self._fixed_gripper and spec.task in IN_HAND_START_TASKS
-        self._obs: dict[str, np.ndarray] | None = None
+        self._obs: dict | None = None
+        # the flattening wrapper stacks the sensors' RGB along channels, in the scene's sensor order
+        self._sensor_order = list(self.sim.scene.sensors) if spec.obs_mode == "rgb" else []
+        missing = [c for c in spec.cameras if spec.obs_mode == "rgb" and CAMERA_SENSORS[c] not in self._sensor_order]
+        if missing:
+            raise ValueError(f"{spec.task} has no camera(s) {missing}; its sensors: {self._sensor_order}")
 
     # -- observations --------------------------------------------------------------------
     @property
@@ -200,11 +246,19 @@ class ChunkedEnv:
         """The underlying ManiSkill env, for privileged state (scripted correctors); never a policy's input."""
         return self._env.unwrapped
 
-    def _convert_obs(self, obs) -> dict[str, np.ndarray]:
+    def _convert_obs(self, obs) -> dict:
         n = self.spec.num_envs
         if isinstance(obs, dict):
             out = {"state": _np(obs["state"]).reshape(n, -1).astype(np.float32)}
-            out["rgb"] = _np(obs["rgb"]).reshape(n, *_np(obs["rgb"]).shape[-3:]).astype(np.uint8)
+            rgb = _np(obs["rgb"])
+            rgb = rgb.reshape(n, *rgb.shape[-3:]).astype(np.uint8)  # [N, H, W, 3 x sensors]
+            images = {}
+            for camera in self.spec.cameras:
+                k = self._sensor_order.index(CAMERA_SENSORS[camera])
+                images[camera] = np.ascontiguousarray(rgb[..., 3 * k : 3 * k + 3])
+            out["images"] = images
+            out["rgb"] = images[self.spec.cameras[0]]
+            out["prompt"] = np.full(n, self.spec.instruction)
             return out
         return {"state": _np(obs).reshape(n, -1).astype(np.float32)}
 
@@ -215,7 +269,7 @@ class ChunkedEnv:
         return self._obs["state"].shape[-1]
 
     # -- control -------------------------------------------------------------------------
-    def reset(self, seeds: list[int] | int) -> dict[str, np.ndarray]:
+    def reset(self, seeds: list[int] | int) -> dict:
         """Reset every sub-env with an explicit seed (one int per sub-env, or one for N=1)."""
         seeds = [seeds] if isinstance(seeds, int) else list(seeds)
         if len(seeds) != self.spec.num_envs:
@@ -325,7 +379,7 @@ class ChunkedEnv:
         success = np.zeros(n, bool)
         success_once = np.zeros(n, bool)
         steps = np.zeros(n, np.int64)
-        last_obs = {k: v.copy() for k, v in self._obs.items()} if n > 1 else None
+        last_obs = _copy_obs(self._obs) if n > 1 else None
         for i in range(c):
             obs, r, term, trunc, succ = self.step(chunk[:, i])
             rewards[active, i] = r[active]
@@ -335,8 +389,7 @@ class ChunkedEnv:
             terminated |= term & active
             truncated |= trunc & active
             if last_obs is not None:
-                for k in obs:
-                    last_obs[k][active] = obs[k][active]
+                _assign_rows(last_obs, obs, active)
             active &= ~(term | trunc)
             if not active.any():
                 break
@@ -351,7 +404,7 @@ class ChunkedEnv:
             rewards=rewards,
         )
 
-    def reset_envs(self, env_idx: list[int], seeds: list[int]) -> dict[str, np.ndarray]:
+    def reset_envs(self, env_idx: list[int], seeds: list[int]) -> dict:
         """Reset only the sub-envs `env_idx`, each with its own seed; returns every sub-env's
         observation (the others' are unchanged). The CPU backend's single env resets whole.
 

@@ -37,6 +37,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -331,6 +332,21 @@ class Pi0Flow(FlowModel):
 
     def pooled(self, ctx: PrefixContext) -> torch.Tensor:
         return ctx.features
+
+    def check_prompt(self, prompt: str, state: np.ndarray | None = None) -> None:
+        """Raise ValueError, saying why, when `encode` could not tokenize `prompt` (a word outside
+        the vocabulary, or over `max_token_len` tokens); pi0.5 needs the row's normalised state
+        [state_dim], which its prompt holds. What a server checks before a request is batched."""
+        c = self.config
+        states = None
+        if self.PI05:
+            if state is None:
+                raise ValueError("pi0.5 checks a prompt with its state row")
+            states = np.asarray(state, np.float32).reshape(1, -1)[:, : c.state_dim]
+        try:
+            tokenize_prompts(self.tokenizer, [prompt], c.max_token_len, states=states, bins=c.state_bins)
+        except ValueError as e:
+            raise ValueError(str(e).replace("obs.prompt[0] ", "the prompt ")) from None
 
     # ------------------------------------------------------------------ parameters
     def expert_parameters(self) -> list[nn.Parameter]:
