@@ -51,14 +51,27 @@ def _architecture(config: dict) -> tuple:
 
 
 def policy_spec(agent: Agent) -> PolicySpec:
-    model = agent.model
+    """The request shapes of `agent`'s policy. A model with named `cameras` (a VLA) reads
+    observation.images and a prompt, which `check_prompt` (the model's, on the normalised
+    state) validates before batching."""
+    model, stats = agent.model, agent.stats
+    cameras = tuple(getattr(model, "cameras", ()))
+    model_check = getattr(model, "check_prompt", None)
+
+    def check_prompt(prompt: str, state: np.ndarray) -> None:
+        model_check(prompt, stats.normalize_obs(state[None].astype(np.float32))[0])
+
     return PolicySpec(
-        obs_dim=agent.stats.obs_dim,
+        obs_dim=stats.obs_dim,
         chunk_size=model.chunk_size,
         action_dim=model.action_dim,
         use_rgb=model.image_size is not None,
         image_size=model.image_size,
         denoise_steps=agent.policy.denoise_steps,
+        cameras=cameras,
+        prompt_required=model_check is not None,
+        state_in_prompt=bool(getattr(getattr(model, "config", None), "pi05", False)),
+        check_prompt=None if model_check is None else check_prompt,
     )
 
 
@@ -100,8 +113,10 @@ class PolicyEngine:
             "denoise_steps": self.spec.denoise_steps,
             "use_rgb": self.spec.use_rgb,
             "image_size": self.spec.image_size,
-            "cameras": ["rgb"] if self.spec.use_rgb else [],  # the observation's image fields
-            "prompt_required": False,  # these policies read no instruction
+            # the observation's image fields: a VLA's named cameras (observation.images.<name>), or
+            # the small decoder's one "rgb"
+            "cameras": list(self.spec.cameras) or (["rgb"] if self.spec.use_rgb else []),
+            "prompt_required": self.spec.prompt_required,
             "groups": agent.model.action_groups.to_dict(),
             "exploration": agent.exploration.to_dict(),
             # the policy's action space: policy = (env - mean) / std; latents live there
@@ -179,6 +194,10 @@ class PolicyEngine:
         else:
             generator = self._generator(reqs[0].seed if len(reqs) == 1 else None)
         obs = {"state": state} if rgb is None else {"state": state, "rgb": rgb}
+        if reqs[0].images is not None:
+            obs["images"] = {c: np.concatenate([r.images[c] for r in reqs]) for c in reqs[0].images}
+        if reqs[0].prompt is not None:
+            obs["prompt"] = [p for r in reqs for p in r.prompt]
         acted = act(agent.model, agent.stats, agent.scheme, obs, generator=generator, explore=explore,
                     device=self.device)  # fmt: skip
         arrays = {k: v.cpu().numpy() for k, v in acted.sampled.tensors().items()}

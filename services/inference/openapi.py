@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from services.inference.schema import (
     MAX_ID_LEN,
+    MAX_PROMPT_CHARS,
     MAX_SEED,
     MSGPACK,
     TRANSITION_OPTIONAL,
@@ -86,16 +87,39 @@ def _observation(spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_s
         state = {"oneOf": [_numbers(s), state]}
     props = {"state": state | {"description": f"[{s}], or [N, {s}] for N observations" if batched_or_single
                                else f"[N, {s}]"}}  # fmt: skip
-    if spec.use_rgb:
-        rgb = _uint8(rows, side, side, 3) if rows else _uint8(side, side, 3)
+
+    def image(what: str) -> dict:
+        one = _uint8(rows, side, side, 3) if rows else _uint8(side, side, 3)
         if batched_or_single:
-            rgb = {"oneOf": [_uint8(side, side, 3), rgb]}
-        props["rgb"] = rgb | {"description": f"uint8 images [{side}, {side}, 3] (a leading N as the state has)"}
+            one = {"oneOf": [_uint8(side, side, 3), one]}
+        return one | {"description": f"{what}: uint8 [{side}, {side}, 3] (a leading N as the state has)"}
+
+    required = ["state"]
+    if spec.cameras:
+        props["images"] = {"type": "object", "properties": {c: image(f"camera {c}") for c in spec.cameras},
+                           "required": list(spec.cameras), "additionalProperties": False,
+                           "description": "the policy's named cameras"}  # fmt: skip
+        props["rgb"] = {"type": "null", "description": "this policy reads named cameras (images)"}
+        required.append("images")
+    elif spec.use_rgb:
+        props["rgb"] = image("the image")
+        required.append("rgb")
     else:
         props["rgb"] = {"type": "null", "description": "this policy reads no images"}
-    props["instruction"] = _nullable({"type": "string"}) | {"description": "read by language-conditioned policies"}
-    return {"type": "object", "properties": props, "required": ["state"] + (["rgb"] if spec.use_rgb else []),
-            "additionalProperties": False}  # fmt: skip
+    if not spec.cameras:
+        props["images"] = {"type": "null", "description": "this policy reads no named cameras"}
+    text = {"type": "string", "maxLength": MAX_PROMPT_CHARS}
+    if spec.prompt_required:
+        one = text | {"pattern": "\\S"}  # not blank
+        prompt = {"anyOf": [one, {"type": "array", "items": one, "minItems": 1}]} if rows else one
+        props["prompt"] = prompt | {"description": "the task instruction (one, or one per row), within the model's "
+                                                   "vocabulary and token budget"}  # fmt: skip
+        props["instruction"] = {"type": "null", "description": "the older name of prompt; send prompt"}
+        required.append("prompt")
+    else:
+        for name in ("prompt", "instruction"):
+            props[name] = _nullable(text) | {"description": "read by language-conditioned policies only"}
+    return {"type": "object", "properties": props, "required": required, "additionalProperties": False}
 
 
 def _content(schema: dict, *, example: dict | None = None, msgpack: bool = True) -> dict:
@@ -132,9 +156,15 @@ def act_operation(spec: PolicySpec, limits: Limits) -> dict:
         "required": ["observation"],
         "additionalProperties": False,
     }
-    obs = {"state": [0.0] * spec.obs_dim}
+    obs: dict = {"state": [0.0] * spec.obs_dim}
     if spec.use_rgb:
-        obs["rgb"] = [[[0, 0, 0]] * spec.image_size] * spec.image_size
+        blank = [[[0, 0, 0]] * spec.image_size] * spec.image_size
+        if spec.cameras:
+            obs["images"] = dict.fromkeys(spec.cameras, blank)
+        else:
+            obs["rgb"] = blank
+    if spec.prompt_required:
+        obs["prompt"] = "the task instruction"
     example = {"observation": obs, "explore": True, "seed": 7}
     answer = ActResult.openapi_schema(chunk_size=spec.chunk_size, action_dim=spec.action_dim,
                                       denoise_steps=spec.denoise_steps)  # fmt: skip

@@ -15,7 +15,8 @@ JSON true/false. Floats must be finite.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -199,6 +200,12 @@ class PolicySpec:
     use_rgb: bool
     image_size: int | None  # the side of the square images the policy reads; None when it reads none
     denoise_steps: int
+    cameras: tuple[str, ...] = ()  # a VLA's named cameras (observation.images); () : "rgb" or none
+    prompt_required: bool = False
+    state_in_prompt: bool = False  # pi0.5: each row's prompt is checked with its own state
+    # raises ValueError, saying why, for a prompt the model cannot encode with a state row [S] (raw
+    # units; pi0.5 writes the state into its prompt, so its token count depends on it)
+    check_prompt: Callable[[str, np.ndarray], None] | None = field(default=None, compare=False, repr=False)
 
     @property
     def rgb_shape(self) -> tuple[int, int, int]:
@@ -206,6 +213,7 @@ class PolicySpec:
 
 
 MAX_SEED = 2**63 - 1
+MAX_PROMPT_CHARS = 1000  # bounds tokenizer work per row; a model's token budget is checked after
 
 
 @dataclass
@@ -215,6 +223,8 @@ class ActRequest:
     explore: bool
     seed: int | None
     batched: bool  # whether the client sent a leading batch axis (the response mirrors it)
+    images: dict[str, np.ndarray] | None = None  # camera -> [B, H, W, 3] uint8
+    prompt: list[str] | None = None  # one per row
 
     @property
     def rows(self) -> int:
@@ -234,29 +244,88 @@ def _ndim(value: object) -> int:
 
 def parse_observation(
     obj: object, field: str, spec: PolicySpec, *, rows: int | None = None, batched: bool | None = None
-) -> tuple[dict[str, np.ndarray], bool]:
-    """{"state": [B, S] or [S], "rgb": ...} -> (arrays with a leading batch axis, whether the
-    client sent one). `rows` / `batched` pin the batch size and form where the caller knows them."""
+) -> tuple[dict, bool]:
+    """{"state": [B, S] or [S], "rgb" | "images": ..., "prompt": ...} -> (arrays with a leading
+    batch axis, "images" a map of them and "prompt" a list of B strings where the policy reads
+    them; whether the client sent the axis). `rows` / `batched` pin the batch size and form
+    where the caller knows them."""
     obs = as_map(obj, field)
-    check_fields(obs, field, required=("state",), optional=("rgb", "instruction"))
-    if "instruction" in obs and obs["instruction"] is not None and not isinstance(obs["instruction"], str):
-        raise invalid(f"{field}.instruction", "expected a string")
+    check_fields(obs, field, required=("state",), optional=("rgb", "images", "prompt", "instruction"))
     is_batched = _ndim(obs["state"]) >= 2
     if batched is not None and is_batched != batched:
         want = f"[N, {spec.obs_dim}] (one row per transition)" if batched else f"[{spec.obs_dim}]"
         raise invalid(f"{field}.state", f"expected shape {want}")
     lead = (rows,) if is_batched else ()
-    out = {"state": array(obs["state"], f"{field}.state", "float", (*lead, spec.obs_dim))}
-    if spec.use_rgb:
+    out: dict = {"state": array(obs["state"], f"{field}.state", "float", (*lead, spec.obs_dim))}
+    n = out["state"].shape[0] if is_batched else 1
+    lead = (n,) if is_batched else ()
+    if spec.cameras:
+        if obs.get("rgb") is not None:
+            raise invalid(f"{field}.rgb", f"this policy reads named cameras: send {field}.images "
+                                          f"with {list(spec.cameras)}")  # fmt: skip
+        if obs.get("images") is None:
+            raise invalid(f"{field}.images", f"field required (the policy reads cameras {list(spec.cameras)})")
+        images = as_map(obs["images"], f"{field}.images")
+        check_fields(images, f"{field}.images", required=spec.cameras, optional=())
+        out["images"] = {c: array(images[c], f"{field}.images.{c}", "uint8", (*lead, *spec.rgb_shape))
+                         for c in spec.cameras}  # fmt: skip
+    elif obs.get("images") is not None:
+        raise invalid(f"{field}.images", "this policy reads no named cameras" + (f" (send {field}.rgb)" if spec.use_rgb
+                                                                               else ""))  # fmt: skip
+    elif spec.use_rgb:
         if obs.get("rgb") is None:
             raise invalid(f"{field}.rgb", "field required (the policy reads images)")
-        lead = (out["state"].shape[0],) if is_batched else ()
         out["rgb"] = array(obs["rgb"], f"{field}.rgb", "uint8", (*lead, *spec.rgb_shape))
     elif obs.get("rgb") is not None:
         raise invalid(f"{field}.rgb", "this policy reads no images")
     if not is_batched:
-        out = {k: v[None] for k, v in out.items()}
+        out = {k: ({c: x[None] for c, x in v.items()} if isinstance(v, dict) else v[None]) for k, v in out.items()}
+    prompt = _prompt(obs, field, spec, n)
+    if prompt is not None:
+        single = isinstance(obs["prompt"], str)
+        for i, (p, state) in enumerate(zip(prompt, out["state"], strict=True)):
+            if spec.check_prompt is not None and (i == 0 or not single or spec.state_in_prompt):
+                try:
+                    spec.check_prompt(p, state)
+                except ValueError as e:
+                    raise invalid(f"{field}.prompt" if single else f"{field}.prompt[{i}]", str(e)) from None
+        out["prompt"] = prompt
     return out, is_batched
+
+
+def _prompt(obs: dict, field: str, spec: PolicySpec, rows: int) -> list[str] | None:
+    """The observation's prompt as one string per row; None for a policy that reads none (which
+    takes one string under either name and ignores it)."""
+    if not spec.prompt_required:
+        for name in ("prompt", "instruction"):
+            value = obs.get(name)
+            if value is not None and not isinstance(value, str):
+                raise invalid(f"{field}.{name}", f"expected a string, got {type(value).__name__}")
+            if value is not None and len(value) > MAX_PROMPT_CHARS:
+                raise invalid(f"{field}.{name}", f"{len(value)} characters; at most {MAX_PROMPT_CHARS}")
+        return None
+    if obs.get("instruction") is not None:
+        raise invalid(f"{field}.instruction", f"this policy reads {field}.prompt (instruction is its older name)")
+    value, where = obs.get("prompt"), f"{field}.prompt"
+    if value is None:
+        raise invalid(where, "field required (the policy reads a task instruction)")
+    if isinstance(value, str):
+        prompts = [value] * rows
+    elif isinstance(value, list):
+        if len(value) != rows:
+            raise invalid(where, f"expected one string, or a list of {rows} (one per row), got {len(value)}")
+        prompts = value
+    else:
+        raise invalid(where, f"expected a string or a list of {rows} strings, got {type(value).__name__}")
+    for i, p in enumerate(prompts):
+        at = where if isinstance(value, str) else f"{where}[{i}]"
+        if not isinstance(p, str):
+            raise invalid(at, f"expected a string, got {type(p).__name__}")
+        if not p.strip():
+            raise invalid(at, "must not be empty")
+        if len(p) > MAX_PROMPT_CHARS:
+            raise invalid(at, f"{len(p)} characters; at most {MAX_PROMPT_CHARS}")
+    return prompts
 
 
 def parse_act(body: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
@@ -270,7 +339,8 @@ def parse_act(body: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
     request_id = body.get("request_id")
     if request_id is not None and (not isinstance(request_id, str) or len(request_id) > MAX_ID_LEN):
         raise invalid("request_id", f"expected a string of at most {MAX_ID_LEN} characters")
-    return ActRequest(state=obs["state"], rgb=obs.get("rgb"), explore=explore, seed=seed, batched=batched)
+    return ActRequest(state=obs["state"], rgb=obs.get("rgb"), explore=explore, seed=seed, batched=batched,
+                      images=obs.get("images"), prompt=obs.get("prompt"))  # fmt: skip
 
 
 # ---------------------------------------------------------------------------- transitions
@@ -293,6 +363,8 @@ def parse_transitions(
     state, zeros when absent); policy_version (-1 when none, e.g. a human's chunk).
     """
     check_fields(body, "", required=TRANSITION_REQUIRED, optional=TRANSITION_OPTIONAL)
+    if spec.cameras:  # the replay's rows hold state and one rgb image; named cameras are not stored yet
+        raise invalid("observation.images", "this server does not store transitions of a policy with named cameras")
     obs, _ = parse_observation(body["observation"], "observation", spec, batched=True)
     n = obs["state"].shape[0]
     if not 1 <= n <= max_rows:

@@ -168,7 +168,10 @@ def metadata(description: dict, spec: PolicySpec) -> dict:
     keys = {"observation/state": {"shape": [spec.obs_dim], "dtype": "float32", "required": True}}
     if spec.use_rgb:
         keys["observation/image"] = {"shape": list(spec.rgb_shape), "dtype": "uint8", "required": True}
-    keys["prompt"] = {"dtype": "str", "required": False}
+    keys["prompt"] = {"dtype": "str", "required": spec.prompt_required}
+    if spec.cameras:  # named cameras travel in the nested form of POST /act: {"observation": {"images": ...}}
+        keys = {"observation": {"dtype": "map", "required": True, "fields": ["state", "images", "prompt"],
+                                "cameras": list(spec.cameras), "image_shape": list(spec.rgb_shape)}}  # fmt: skip
     return description | {"observation_keys": keys, "transport": TRANSPORT}
 
 
