@@ -249,7 +249,7 @@ def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5
     """An arm's measures over its finished seeds: training-time curve ends, held-out success with
     its bootstrap interval over seeds, env steps to each threshold (mean and interval over the
     seeds that reached it), the noise scale at the end. None when no seed has finished."""
-    from structrl.stats import bootstrap_ci, steps_to_threshold_ci
+    from structrl.stats import binomial_se, bootstrap_ci, steps_to_threshold_ci
 
     runs = [data_dir / run_id(arm, s) for s in arm.seeds]
     runs = [d for d in runs if (d / "summary.json").exists() and (d / "evals.jsonl").exists()]
@@ -267,8 +267,10 @@ def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5
     held = [json.loads((d / "heldout.json").read_text()) for d in runs if (d / "heldout.json").exists()]
     if held:
         vals = [h["success_at_end"] for h in held]
-        out["heldout"] = {"values": vals, "mean": float(sum(vals) / len(vals)), "ci": bootstrap_ci(vals),
-                          "episodes": len(held[0]["episodes"])}  # fmt: skip
+        mean, n = float(sum(vals) / len(vals)), len(held[0]["episodes"])
+        # ci: over seeds (percentile bootstrap); se: the binomial standard error of all episodes pooled
+        out["heldout"] = {"values": vals, "mean": mean, "ci": bootstrap_ci(vals), "episodes": n,
+                          "se": binomial_se(mean, n * len(vals))}  # fmt: skip
     sig = []
     for d in runs:
         lines = (d / "history.jsonl").read_text().splitlines() if (d / "history.jsonl").exists() else []
@@ -283,16 +285,19 @@ def report(spec: SweepSpec) -> dict:
     """Every arm's measures (see `arm_report`), printed as a table and written to
     `<data_dir>/report.json`."""
     arms = [r for a in spec.arms if (r := arm_report(spec.data_dir, a)) is not None]
-    print(f"{'arm':44s} seeds  final (train evals)  held-out mean [95% CI]   to 50%          to 80%")
+    print(f"{'arm':44s} seeds  final (train evals)  held-out +- SE [95% CI over seeds]  to 50%          to 80%")
     for r in arms:
         fin = sum(r["final"]) / len(r["final"])
         h = r.get("heldout")
-        held = f"{h['mean']:.3f} [{h['ci'][0]:.3f}, {h['ci'][1]:.3f}]" if h else "-"
+        held = "-"
+        if h:
+            ci = f" [{h['ci'][0]:.3f}, {h['ci'][1]:.3f}]" if r["seeds"] > 1 else ""
+            held = f"{h['mean']:.3f} +- {h['se']:.3f}{ci}"
         cols = []
         for thr in ("0.5", "0.8"):
             s = r[f"steps_to_{thr}"]
             cols.append(f"{s['reached']}/{s['runs']} {s['mean'] / 1000:.0f}k" if s["mean"] is not None else
                         f"{s['reached']}/{s['runs']}")  # fmt: skip
-        print(f"{r['label']:44s} {r['seeds']:5d}  {fin:19.3f}  {held:24s} {cols[0]:15s} {cols[1]}")
+        print(f"{r['label']:44s} {r['seeds']:5d}  {fin:19.3f}  {held:35s} {cols[0]:15s} {cols[1]}")
     (spec.data_dir / "report.json").write_text(json.dumps({"name": spec.name, "arms": arms}, indent=1))
     return {"name": spec.name, "arms": arms}
