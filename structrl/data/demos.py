@@ -7,9 +7,19 @@ when the converted execution succeeds; it ends at the first successful step.
 
 Output is one directory, written atomically, in ManiSkill's trajectory layout:
   trajectory.h5     traj_<i>/{obs [L+1,S], actions [L,D], rewards, terminated, truncated, success}
-  trajectory.json   env_info + per-episode metadata (seed, control mode, length)
+                    and, with `cameras`, traj_<i>/obs_images/<camera> uint8 [L+1, H, W, 3]
+  trajectory.json   env_info + per-episode metadata (seed, control mode, length); with
+                    `cameras`, env_info also has "cameras", "image_size" and the task's
+                    "instruction" (`structrl.envs.instructions`)
   stats.json        observation / action normalisation statistics
   manifest.json     what was generated, how fast, and the sha256 of every file
+
+Images (`DemoConfig.cameras`, for policies that read them): the sensor cameras of `ChunkedEnv`'s
+rgb mode, rendered at `image_size` on every recorded step, and `obs` is then the rgb mode's
+state vector (proprioception and task state, without the object poses of the state mode), the
+observation such a policy acts on. Each camera is one HDF5 dataset chunked per frame and
+compressed losslessly (gzip level `IMAGE_GZIP_LEVEL`, with the byte-shuffle filter): any HDF5
+reader decodes it with no codec of ours, frame by frame.
 """
 
 from __future__ import annotations
@@ -27,11 +37,21 @@ import numpy as np
 from structrl.data.io import atomic_dir, sha256_file
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX
-from structrl.envs.maniskill import FIXED_GRIPPER_COMMAND, IN_HAND_START_TASKS, EnvSpec, make_gym_env
+from structrl.envs.instructions import instruction
+from structrl.envs.maniskill import (
+    FIXED_GRIPPER_COMMAND,
+    IN_HAND_START_TASKS,
+    EnvSpec,
+    make_gym_env,
+    sensor_order,
+    split_cameras,
+)
 
 # Conversion may take a few extra steps per planned step; this cap only bounds a runaway.
 _RECORD_STEP_CAP = 2000
 DEMO_FILES = ("trajectory.h5", "trajectory.json", "stats.json")
+IMAGES_GROUP = "obs_images"  # traj_<i>/obs_images/<camera>
+IMAGE_GZIP_LEVEL = 4
 
 
 @dataclass(frozen=True)
@@ -51,9 +71,13 @@ class DemoConfig:
     # the corrector's own, noise-free action is what is recorded (DART, Laskey et al. 2017): the
     # demos then also show how to get back from the states that small errors lead to
     action_noise: float = 0.0
+    # record these sensor cameras (EnvSpec.cameras: "base", "hand") at image_size; () : state only
+    cameras: tuple[str, ...] = ()
+    image_size: int = 64
 
     def __post_init__(self) -> None:
-        EnvSpec(task=self.task, control_mode=self.control_mode)  # validates task and mode
+        object.__setattr__(self, "cameras", tuple(self.cameras))
+        self.env_spec()  # validates task, mode, cameras and image size
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
         if self.workers < 1:
@@ -80,6 +104,12 @@ class DemoConfig:
             raise ValueError(f"{self.task}'s planner starts from the table; {self.control_mode!r} starts in hand: "
                              "use source='corrector'")  # fmt: skip
 
+    def env_spec(self, **overrides) -> EnvSpec:
+        """The recorded env: rgb mode with the cameras when there are any, else state."""
+        if self.cameras:
+            overrides = {"obs_mode": "rgb", "cameras": self.cameras, "image_size": self.image_size, **overrides}
+        return EnvSpec(task=self.task, control_mode=self.control_mode, **overrides)
+
     @property
     def resolved_source(self) -> str:
         if self.source != "auto":
@@ -95,6 +125,7 @@ class Episode:
     actions: np.ndarray  # [L, D]
     rewards: np.ndarray  # [L]
     success: np.ndarray  # [L]
+    images: dict[str, np.ndarray] | None = None  # camera -> uint8 [L+1, H, W, 3]
 
     @property
     def length(self) -> int:
@@ -104,9 +135,12 @@ class Episode:
 class _StepRecorder:
     """Wraps a gym env and records every step that passes through it."""
 
-    def __init__(self, env) -> None:
+    def __init__(self, env, cameras: tuple[str, ...] = ()) -> None:
         self._env = env
+        self.cameras = cameras
+        self._sensors = sensor_order(env) if cameras else []
         self.obs: list[np.ndarray] = []
+        self.frames: dict[str, list[np.ndarray]] = {}
         self.actions: list[np.ndarray] = []
         self.rewards: list[float] = []
         self.success: list[bool] = []
@@ -117,15 +151,28 @@ class _StepRecorder:
 
     def reset(self, **kwargs):
         obs, info = self._env.reset(**kwargs)
-        self.obs = [_flat(obs)]
+        self.obs, self.frames = [], {c: [] for c in self.cameras}
+        self._record(obs)
         self.actions, self.rewards, self.success, self.done = [], [], [], False
         return obs, info
+
+    def _record(self, obs) -> None:
+        if not self.cameras:
+            self.obs.append(_flat(obs))
+            return
+        self.obs.append(_flat(obs["state"]))
+        rgb = _np(obs["rgb"])
+        for camera, frame in split_cameras(rgb.reshape(rgb.shape[-3:]), self._sensors, self.cameras).items():
+            self.frames[camera].append(frame)
+
+    def images(self) -> dict[str, np.ndarray] | None:
+        return {c: np.stack(x) for c, x in self.frames.items()} if self.cameras else None
 
     def step(self, action):
         out = self._env.step(action)
         obs, reward, terminated, _, info = out
         if not self.done:  # stop recording at the first success (or termination)
-            self.obs.append(_flat(obs))
+            self._record(obs)
             self.actions.append(np.asarray(_np(action), np.float32).reshape(-1))
             self.rewards.append(float(_np(reward).reshape(-1)[0]))
             succ = bool(_np(info.get("success", False)).reshape(-1)[0])
@@ -152,7 +199,7 @@ class _Worker:
 
         self.cfg = cfg
         self.solve = MP_SOLUTIONS[cfg.task]
-        spec = EnvSpec(task=cfg.task, control_mode=cfg.control_mode, backend="cpu")
+        spec = cfg.env_spec(backend="cpu")
         self.fixed_gripper = cfg.control_mode.endswith(FIXED_GRIPPER_SUFFIX)
 
         def joint_env():
@@ -168,7 +215,7 @@ class _Worker:
         self.plan_env = _ActionLog(joint_env())
         self.source_env = joint_env()
         target, _ = make_gym_env(spec, max_episode_steps=_RECORD_STEP_CAP)
-        self.target_env = _StepRecorder(target)
+        self.target_env = _StepRecorder(target, cfg.cameras)
 
     def __call__(self, seed: int) -> Episode | None:
         from mani_skill.trajectory.utils.actions.conversion import from_pd_joint_pos
@@ -209,6 +256,7 @@ class _Worker:
             actions=actions,
             rewards=np.asarray(rec.rewards, np.float32),
             success=np.asarray(rec.success, bool),
+            images=rec.images(),
         )
 
 
@@ -220,8 +268,7 @@ class _CorrectorWorker:
         from structrl.envs.maniskill import ChunkedEnv
 
         self.corrector = CORRECTORS[cfg.task]()
-        self.env = ChunkedEnv(EnvSpec(task=cfg.task, control_mode=cfg.control_mode, backend="cpu",
-                                      max_episode_steps=_RECORD_STEP_CAP))  # fmt: skip
+        self.env = ChunkedEnv(cfg.env_spec(backend="cpu", max_episode_steps=_RECORD_STEP_CAP))
         self.max_steps = EnvSpec(task=cfg.task).horizon
         self.action_noise = cfg.action_noise
 
@@ -327,7 +374,7 @@ def _check_replaceable(out_dir: Path, cfg: DemoConfig) -> None:
         old = {}
     # a manifest from before a field existed holds that field's default
     old = {**{f.name: f.default for f in fields(DemoConfig)}, **old}
-    new = asdict(cfg)
+    new = json.loads(json.dumps(asdict(cfg)))  # as the manifest holds it (tuples as lists)
     differ = sorted(k for k in set(old) | set(new) if k != "workers" and old.get(k) != new.get(k))
     if differ:
         changes = ", ".join(f"{k}: {old.get(k)!r} there, {new.get(k)!r} here" for k in differ)
@@ -391,11 +438,18 @@ def write_episodes(directory: Path, episodes: list[Episode], cfg: DemoConfig) ->
             g.create_dataset("success", data=ep.success)
             g.create_dataset("terminated", data=ep.success)
             g.create_dataset("truncated", data=np.zeros(ep.length, bool))
+            for camera, frames in (ep.images or {}).items():
+                g.create_dataset(f"{IMAGES_GROUP}/{camera}", data=frames, chunks=(1, *frames.shape[1:]),
+                                 compression="gzip", compression_opts=IMAGE_GZIP_LEVEL, shuffle=True)  # fmt: skip
+    env_info = {
+        "env_id": cfg.task,
+        "env_kwargs": {"control_mode": cfg.control_mode, "obs_mode": "rgb" if cfg.cameras else "state",
+                       "sim_backend": "physx_cpu"},
+    }  # fmt: skip
+    if cfg.cameras:
+        env_info |= {"cameras": list(cfg.cameras), "image_size": cfg.image_size, "instruction": instruction(cfg.task)}
     meta = {
-        "env_info": {
-            "env_id": cfg.task,
-            "env_kwargs": {"control_mode": cfg.control_mode, "obs_mode": "state", "sim_backend": "physx_cpu"},
-        },
+        "env_info": env_info,
         "source_type": "motionplanning" if cfg.resolved_source == "planner" else "scripted_corrector",
         "episodes": [
             {
@@ -410,6 +464,5 @@ def write_episodes(directory: Path, episodes: list[Episode], cfg: DemoConfig) ->
         ],
     }
     (directory / "trajectory.json").write_text(json.dumps(meta, indent=2))
-    NormStats.fit(
-        np.concatenate([ep.obs for ep in episodes]), np.concatenate([ep.actions for ep in episodes])
-    ).save(directory / "stats.json")
+    stats = NormStats.fit(np.concatenate([ep.obs for ep in episodes]), np.concatenate([ep.actions for ep in episodes]))
+    stats.save(directory / "stats.json")

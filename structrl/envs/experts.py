@@ -331,7 +331,8 @@ def corrector_episode(
     env, corrector, seed: int, max_steps: int, *, action_noise: float = 0.0, rng: np.random.Generator | None = None
 ) -> dict[str, np.ndarray]:
     """One episode of `corrector` alone on a ChunkedEnv from `seed`, until success, termination,
-    truncation or `max_steps`: obs [L+1, S], actions [L, D], rewards [L], success [L].
+    truncation or `max_steps`: obs [L+1, S], actions [L, D], rewards [L], success [L], and in
+    rgb mode images {camera: uint8 [L+1, H, W, 3]}.
 
     With `action_noise` > 0 the env executes the corrector's action plus N(0, action_noise^2) on
     the pos and rot dims (clipped to [-1, 1]); `actions` holds the corrector's noise-free ones.
@@ -339,7 +340,9 @@ def corrector_episode(
     if action_noise > 0 and rng is None:
         raise ValueError("action_noise needs an rng")
     noisy = np.asarray(env.groups.pos + env.groups.rot, np.int64)
-    obs = [env.reset(seed)["state"][0]]
+    first = env.reset(seed)
+    obs = [first["state"][0]]
+    frames = {c: [x[0]] for c, x in first.get("images", {}).items()}
     actions, rewards, success = [], [], []
     for _ in range(max_steps):
         action = np.asarray(corrector(env.sim), np.float32)
@@ -348,10 +351,15 @@ def corrector_episode(
             executed[noisy] = np.clip(executed[noisy] + rng.normal(0.0, action_noise, len(noisy)), -1.0, 1.0)
         o, r, term, trunc, succ = env.step(executed[None])
         obs.append(o["state"][0])
+        for c, x in o.get("images", {}).items():
+            frames[c].append(x[0])
         actions.append(action)
         rewards.append(float(r[0]))
         success.append(bool(succ[0]))
         if succ[0] or term[0] or trunc[0]:
             break
-    return {"obs": np.stack(obs), "actions": np.stack(actions), "rewards": np.asarray(rewards, np.float32),
-            "success": np.asarray(success, bool)}  # fmt: skip
+    out = {"obs": np.stack(obs), "actions": np.stack(actions), "rewards": np.asarray(rewards, np.float32),
+           "success": np.asarray(success, bool)}  # fmt: skip
+    if frames:
+        out["images"] = {c: np.stack(x) for c, x in frames.items()}
+    return out

@@ -184,6 +184,20 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
+def sensor_order(env) -> list[str]:
+    """The ManiSkill sensor names of a (wrapped) env in the order its flattened RGB stacks them."""
+    return list(env.unwrapped.scene.sensors)
+
+
+def split_cameras(rgb: np.ndarray, sensors: list[str], cameras: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The flattening wrapper's RGB [..., H, W, 3 x sensors] -> {camera: uint8 [..., H, W, 3]}."""
+    out = {}
+    for camera in cameras:
+        k = sensors.index(CAMERA_SENSORS[camera])
+        out[camera] = np.ascontiguousarray(rgb[..., 3 * k : 3 * k + 3]).astype(np.uint8, copy=False)
+    return out
+
+
 def _copy_obs(obs: dict) -> dict:
     return {k: _copy_obs(v) if isinstance(v, dict) else v.copy() for k, v in obs.items()}
 
@@ -235,7 +249,7 @@ class ChunkedEnv:
         self.in_hand_start = self._fixed_gripper and spec.task in IN_HAND_START_TASKS
         self._obs: dict | None = None
         # the flattening wrapper stacks the sensors' RGB along channels, in the scene's sensor order
-        self._sensor_order = list(self.sim.scene.sensors) if spec.obs_mode == "rgb" else []
+        self._sensor_order = sensor_order(env) if spec.obs_mode == "rgb" else []
         missing = [c for c in spec.cameras if spec.obs_mode == "rgb" and CAMERA_SENSORS[c] not in self._sensor_order]
         if missing:
             raise ValueError(f"{spec.task} has no camera(s) {missing}; its sensors: {self._sensor_order}")
@@ -251,11 +265,7 @@ class ChunkedEnv:
         if isinstance(obs, dict):
             out = {"state": _np(obs["state"]).reshape(n, -1).astype(np.float32)}
             rgb = _np(obs["rgb"])
-            rgb = rgb.reshape(n, *rgb.shape[-3:]).astype(np.uint8)  # [N, H, W, 3 x sensors]
-            images = {}
-            for camera in self.spec.cameras:
-                k = self._sensor_order.index(CAMERA_SENSORS[camera])
-                images[camera] = np.ascontiguousarray(rgb[..., 3 * k : 3 * k + 3])
+            images = split_cameras(rgb.reshape(n, *rgb.shape[-3:]), self._sensor_order, self.spec.cameras)
             out["images"] = images
             out["rgb"] = images[self.spec.cameras[0]]
             out["prompt"] = np.full(n, self.spec.instruction)
