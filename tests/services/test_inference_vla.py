@@ -163,3 +163,31 @@ def test_every_bad_image_or_prompt_gets_a_4xx_naming_the_field(checkpoint, redis
         assert _post(url, {"observation": batch}, kind="json").json()["field"] == "observation.prompt"
         # and the server still answers
         assert _post(url, {"observation": obs}).status_code == 200
+
+
+def test_concurrent_image_clients_each_get_their_solo_chunk(checkpoint, redis_url, redis_client):
+    from concurrent.futures import ThreadPoolExecutor
+
+    agent = Agent.from_checkpoint(checkpoint).eval()
+    rng = np.random.default_rng(2)
+    prompts = [TASK_INSTRUCTIONS[t] for t in ("PushCube-v1", "PickCube-v1", "StackCube-v1", "PlugCharger-v1")]
+    bodies = [{"observation": {**_observation(rng), "prompt": p}, "seed": 20 + i} for i, p in enumerate(prompts * 2)]
+    with served(redis_url, checkpoint) as url, ThreadPoolExecutor(len(bodies)) as pool:
+        answers = [_answer(r) for r in pool.map(lambda b: _post(url, b), bodies)]
+    for body, a in zip(bodies, answers, strict=True):
+        np.testing.assert_allclose(a.action, _reference(agent, body["observation"], body["seed"]), atol=1e-5)
+
+
+def test_a_pi05_prompt_budget_counts_the_state_tokens(tmp_path, redis_url, redis_client):
+    ckpt = str(tiny_vla_checkpoint(tmp_path / "pi05", family="pi05", state_dim=S, cameras=CAMERAS))
+    agent = Agent.from_checkpoint(ckpt).eval()
+    obs = _observation(np.random.default_rng(3))
+    with served(redis_url, ckpt) as url:
+        a = _answer(_post(url, {"observation": obs, "seed": 1}))
+        np.testing.assert_allclose(a.action, _reference(agent, obs, 1), atol=1e-5)
+        # "<bos> Task : {n words} , State : {25 bins} ; \n Action :" is n + 35 tokens: 29 words fit the
+        # budget of 64, 30 do not
+        assert _post(url, {"observation": {**obs, "prompt": " ".join(["push"] * 29)}}).status_code == 200
+        r = _post(url, {"observation": {**obs, "prompt": " ".join(["push"] * 30)}}, kind="json")
+        assert r.status_code == 422 and r.json()["field"] == "observation.prompt"
+        assert "65 tokens, over the model's budget of 64" in r.json()["detail"]
