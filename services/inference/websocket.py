@@ -11,7 +11,9 @@ raw bytes, "dtype": numpy's dtype string, "shape": [...]}, a numpy scalar {"__np
 byte order) are accepted: object, void, complex and string dtypes are refused.
 
 An observation frame uses openpi's keys (`observation/state`, `observation/image`, `prompt`)
-or the nested `observation` of POST /act; `explore`, `seed` and `request_id` are optional as
+or the nested `observation` of POST /act; for a policy with named cameras (a VLA), openpi's
+`observation/image` is its first camera and `observation/wrist_image` its second (LIBERO's
+pair; other cameras need the nested form), and `prompt` is required; `explore`, `seed` and `request_id` are optional as
 there. It is validated by the same code as an /act body (`schema.parse_act`) and answered
 through the same dynamic batcher, so websocket robots share model batches with each other and
 with HTTP clients, and follow the same weight swaps. The reply is `ActResult.to_openpi_payload()`.
@@ -151,6 +153,8 @@ def parse_frame(frame: dict, spec: PolicySpec, *, max_rows: int) -> tuple[ActReq
     errors name the field as the frame did."""
     if "observation" in frame:  # the nested names of POST /act
         return parse_act(frame, spec, max_rows=max_rows), frame.get("request_id")
+    if spec.cameras:
+        return _parse_camera_frame(frame, spec, max_rows=max_rows), frame.get("request_id")
     optional = (*(k for k in OPENPI_KEYS if k != "observation/state"), WRIST, *REQUEST_KEYS)
     check_fields(frame, "", required=("observation/state",), optional=optional)
     if frame.get(WRIST) is not None:
@@ -163,15 +167,46 @@ def parse_frame(frame: dict, spec: PolicySpec, *, max_rows: int) -> tuple[ActReq
         raise _in_openpi_names(e) from None
 
 
+def _camera_keys(spec: PolicySpec) -> dict[str, str]:
+    """openpi's image keys -> a named-camera policy's cameras (the first two, in its order)."""
+    return dict(zip(("observation/image", WRIST), spec.cameras, strict=False))
+
+
+def _parse_camera_frame(frame: dict, spec: PolicySpec, *, max_rows: int) -> ActRequest:
+    cameras = _camera_keys(spec)
+    if len(spec.cameras) > len(cameras):
+        raise invalid("observation", f"this policy reads cameras {list(spec.cameras)}: send the nested "
+                                     "observation of POST /act (observation.images)")  # fmt: skip
+    check_fields(frame, "", required=("observation/state", *cameras, "prompt"), optional=REQUEST_KEYS)
+    obs = {"state": frame["observation/state"], "images": {ours: frame[theirs] for theirs, ours in cameras.items()},
+           "prompt": frame["prompt"]}  # fmt: skip
+    body = {"observation": obs} | {k: frame[k] for k in REQUEST_KEYS if k in frame}
+    names = {f"observation.images.{ours}": theirs for theirs, ours in cameras.items()}
+    names |= {"observation.state": "observation/state", "observation.prompt": "prompt"}
+    try:
+        return parse_act(body, spec, max_rows=max_rows)
+    except RequestError as e:
+        for ours, theirs in names.items():
+            if e.field == ours or e.field.startswith((ours + ".", ours + "[")):
+                raise RequestError(e.status, theirs + e.field[len(ours) :], e.message) from None
+        raise
+
+
 def metadata(description: dict, spec: PolicySpec) -> dict:
     """The frame sent on connect: /v1/policy's description and the keys an observation frame takes."""
     keys = {"observation/state": {"shape": [spec.obs_dim], "dtype": "float32", "required": True}}
     if spec.use_rgb:
         keys["observation/image"] = {"shape": list(spec.rgb_shape), "dtype": "uint8", "required": True}
     keys["prompt"] = {"dtype": "str", "required": spec.prompt_required}
-    if spec.cameras:  # named cameras travel in the nested form of POST /act: {"observation": {"images": ...}}
-        keys = {"observation": {"dtype": "map", "required": True, "fields": ["state", "images", "prompt"],
-                                "cameras": list(spec.cameras), "image_shape": list(spec.rgb_shape)}}  # fmt: skip
+    if spec.cameras:
+        cameras = _camera_keys(spec)
+        if len(spec.cameras) > len(cameras):  # only the nested form of POST /act names them all
+            keys = {"observation": {"dtype": "map", "required": True, "fields": ["state", "images", "prompt"],
+                                    "cameras": list(spec.cameras), "image_shape": list(spec.rgb_shape)}}  # fmt: skip
+        else:
+            image = {"shape": list(spec.rgb_shape), "dtype": "uint8", "required": True}
+            keys = {"observation/state": keys["observation/state"], **{k: image | {"camera": c}
+                    for k, c in cameras.items()}, "prompt": keys["prompt"]}  # fmt: skip
     return description | {"observation_keys": keys, "transport": TRANSPORT}
 
 

@@ -6,6 +6,7 @@ image or prompt is a 4xx naming the field."""
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from contextlib import contextmanager
@@ -191,3 +192,26 @@ def test_a_pi05_prompt_budget_counts_the_state_tokens(tmp_path, redis_url, redis
         r = _post(url, {"observation": {**obs, "prompt": " ".join(["push"] * 30)}}, kind="json")
         assert r.status_code == 422 and r.json()["field"] == "observation.prompt"
         assert "65 tokens, over the model's budget of 64" in r.json()["detail"]
+
+
+@pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
+def test_openpi_websocket_frames_carry_the_two_cameras_and_the_prompt(checkpoint, redis_url, redis_client):
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    agent = Agent.from_checkpoint(checkpoint).eval()
+    obs = _observation(np.random.default_rng(4))
+    frame = {"observation/state": obs["state"], "observation/image": obs["images"]["base"],
+             "observation/wrist_image": obs["images"]["hand"], "prompt": PROMPT, "seed": 9}  # fmt: skip
+    with served(redis_url, checkpoint) as url:
+        host, port = url.removeprefix("http://").split(":")
+        ws = WebsocketClientPolicy(host, int(port))
+        keys = ws.get_server_metadata()["observation_keys"]
+        assert keys["observation/image"]["camera"] == "base" and keys["observation/wrist_image"]["camera"] == "hand"
+        assert keys["prompt"]["required"] is True
+        reply = ws.infer(frame)
+        np.testing.assert_allclose(reply["actions"], _reference(agent, obs, 9), atol=1e-5)
+        for key, value in (("observation/wrist_image", np.zeros((SIDE, SIDE, 4), np.uint8)), ("prompt", "the banana")):
+            with pytest.raises(RuntimeError, match=re.escape(key)):
+                ws.infer({**frame, key: value})
+        with pytest.raises(RuntimeError, match="prompt"):
+            ws.infer({k: v for k, v in frame.items() if k != "prompt"})
