@@ -75,6 +75,16 @@ def policy_spec(agent: Agent) -> PolicySpec:
     )
 
 
+def _by_image_shape(requests: list[ActRequest], group: list[int]) -> list[list[int]]:
+    """`group` split into runs of requests whose images have the same shapes (one model call each:
+    the model's preprocessing resizes a batch of one shape); [] for an empty group."""
+    out: dict[tuple, list[int]] = {}
+    for i in group:
+        images = requests[i].images or {}
+        out.setdefault(tuple((c, x.shape[1:]) for c, x in images.items()), []).append(i)
+    return list(out.values())
+
+
 class PolicyEngine:
     def __init__(
         self, agent: Agent, *, version: int, device: str = "cpu", seed: int = 0, threads: int = 1,
@@ -179,8 +189,8 @@ class PolicyEngine:
                     groups = [[i for i in idx if requests[i].seed is None]]
                     groups += [[i] for i in idx if requests[i].seed is not None]
                 for group in groups:
-                    if group:
-                        self._forward(agent, version, requests, group, explore=explore, results=results)
+                    for rows in _by_image_shape(requests, group):  # named cameras may arrive at any size
+                        self._forward(agent, version, requests, rows, explore=explore, results=results)
         return results  # type: ignore[return-value]
 
     def _forward(self, agent: Agent, version: int, requests, group: list[int], *, explore: bool, results) -> None:

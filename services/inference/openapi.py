@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 from services.inference.schema import (
     MAX_ID_LEN,
+    MAX_IMAGE_SIDE,
     MAX_PROMPT_CHARS,
     MAX_SEED,
     MSGPACK,
@@ -94,9 +95,17 @@ def _observation(spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_s
             one = {"oneOf": [_uint8(side, side, 3), one]}
         return one | {"description": f"{what}: uint8 [{side}, {side}, 3] (a leading N as the state has)"}
 
+    def camera(name: str) -> dict:
+        any_side = (1, MAX_IMAGE_SIDE)
+        one = _uint8(rows, any_side, any_side, 3) if rows else _uint8(any_side, any_side, 3)
+        if batched_or_single:
+            one = {"oneOf": [_uint8(any_side, any_side, 3), one]}
+        return one | {"description": f"camera {name}: uint8 [H, W, 3], any size (resized to {side} x {side} keeping "
+                                     f"the aspect ratio), a leading N as the state has"}  # fmt: skip
+
     required = ["state"]
     if spec.cameras:
-        props["images"] = {"type": "object", "properties": {c: image(f"camera {c}") for c in spec.cameras},
+        props["images"] = {"type": "object", "properties": {c: camera(c) for c in spec.cameras},
                            "required": list(spec.cameras), "additionalProperties": False,
                            "description": "the policy's named cameras"}  # fmt: skip
         props["rgb"] = {"type": "null", "description": "this policy reads named cameras (images)"}

@@ -214,6 +214,7 @@ class PolicySpec:
 
 MAX_SEED = 2**63 - 1
 MAX_PROMPT_CHARS = 1000  # bounds tokenizer work per row; a model's token budget is checked after
+MAX_IMAGE_SIDE = 2048  # a named camera's image side, in pixels, before the model resizes it
 
 
 @dataclass
@@ -267,8 +268,7 @@ def parse_observation(
             raise invalid(f"{field}.images", f"field required (the policy reads cameras {list(spec.cameras)})")
         images = as_map(obs["images"], f"{field}.images")
         check_fields(images, f"{field}.images", required=spec.cameras, optional=())
-        out["images"] = {c: array(images[c], f"{field}.images.{c}", "uint8", (*lead, *spec.rgb_shape))
-                         for c in spec.cameras}  # fmt: skip
+        out["images"] = {c: _image(images[c], f"{field}.images.{c}", lead) for c in spec.cameras}
     elif obs.get("images") is not None:
         raise invalid(f"{field}.images", "this policy reads no named cameras" + (f" (send {field}.rgb)" if spec.use_rgb
                                                                                else ""))  # fmt: skip
@@ -291,6 +291,16 @@ def parse_observation(
                     raise invalid(f"{field}.prompt" if single else f"{field}.prompt[{i}]", str(e)) from None
         out["prompt"] = prompt
     return out, is_batched
+
+
+def _image(value: object, field: str, lead: tuple[int, ...]) -> np.ndarray:
+    """A named camera's uint8 [(N,) H, W, 3] at any size up to MAX_IMAGE_SIDE: the model's one
+    preprocessing function resizes it (keeping the aspect ratio) to its image size."""
+    image = array(value, field, "uint8", (*lead, None, None, 3))
+    h, w = image.shape[-3:-1]
+    if not (1 <= h <= MAX_IMAGE_SIDE and 1 <= w <= MAX_IMAGE_SIDE):
+        raise invalid(field, f"image sides must lie in [1, {MAX_IMAGE_SIDE}] pixels, got {h} x {w}")
+    return image
 
 
 def _prompt(obs: dict, field: str, spec: PolicySpec, rows: int) -> list[str] | None:

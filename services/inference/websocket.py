@@ -204,7 +204,8 @@ def metadata(description: dict, spec: PolicySpec) -> dict:
             keys = {"observation": {"dtype": "map", "required": True, "fields": ["state", "images", "prompt"],
                                     "cameras": list(spec.cameras), "image_shape": list(spec.rgb_shape)}}  # fmt: skip
         else:
-            image = {"shape": list(spec.rgb_shape), "dtype": "uint8", "required": True}
+            # any size: the model resizes to its image size, keeping the aspect ratio
+            image = {"shape": [None, None, 3], "dtype": "uint8", "required": True, "resized_to": list(spec.rgb_shape)}
             keys = {"observation/state": keys["observation/state"], **{k: image | {"camera": c}
                     for k, c in cameras.items()}, "prompt": keys["prompt"]}  # fmt: skip
     return description | {"observation_keys": keys, "transport": TRANSPORT}

@@ -107,6 +107,13 @@ def test_act_with_images_and_a_prompt_answers_the_in_process_chunk(checkpoint, r
         # the prompt reaches the model
         other = _answer(_post(url, {"observation": {**obs, "prompt": TASK_INSTRUCTIONS["PickCube-v1"]}, "seed": 3}))
         assert not np.allclose(other.action, a.action, atol=1e-4)
+        # images at another size (a camera's own): resized by the model's one preprocessing function,
+        # in-process and served alike, and batched apart from other sizes
+        wide = {**obs, "images": {"base": rng.integers(0, 256, (48, 80, 3), dtype=np.uint8),
+                                  "hand": obs["images"]["hand"]}}  # fmt: skip
+        w = _answer(_post(url, {"observation": wide, "seed": 3}))
+        np.testing.assert_allclose(w.action, _reference(agent, wide, 3), atol=1e-5)
+        assert not np.allclose(w.action, a.action, atol=1e-4)
         # a client batch with one prompt per row
         batch = _observation(rng, 2)
         batch["prompt"] = [PROMPT, TASK_INSTRUCTIONS["StackCube-v1"]]
@@ -121,7 +128,11 @@ def _without(d: dict, key: str) -> dict:
 
 
 BAD = [
-    ("image shape", lambda o: {**o, "images": {**o["images"], "base": np.zeros((SIDE - 1, SIDE, 3), np.uint8)}},
+    ("image shape", lambda o: {**o, "images": {**o["images"], "base": np.zeros((SIDE, SIDE), np.uint8)}},
+     "observation.images.base"),
+    ("image too large", lambda o: {**o, "images": {**o["images"], "base": np.zeros((1, 4096, 3), np.uint8)}},
+     "observation.images.base"),
+    ("image batch axis", lambda o: {**o, "images": {**o["images"], "base": o["images"]["base"][None]}},
      "observation.images.base"),
     ("image channels", lambda o: {**o, "images": {**o["images"], "hand": np.zeros((SIDE, SIDE, 4), np.uint8)}},
      "observation.images.hand"),
@@ -173,6 +184,8 @@ def test_concurrent_image_clients_each_get_their_solo_chunk(checkpoint, redis_ur
     rng = np.random.default_rng(2)
     prompts = [TASK_INSTRUCTIONS[t] for t in ("PushCube-v1", "PickCube-v1", "StackCube-v1", "PlugCharger-v1")]
     bodies = [{"observation": {**_observation(rng), "prompt": p}, "seed": 20 + i} for i, p in enumerate(prompts * 2)]
+    for body in bodies[::3]:  # some at the cameras' native size, which the model resizes
+        body["observation"]["images"]["hand"] = rng.integers(0, 256, (96, 128, 3), dtype=np.uint8)
     with served(redis_url, checkpoint) as url, ThreadPoolExecutor(len(bodies)) as pool:
         answers = [_answer(r) for r in pool.map(lambda b: _post(url, b), bodies)]
     for body, a in zip(bodies, answers, strict=True):
