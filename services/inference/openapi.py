@@ -262,8 +262,11 @@ def policy_schema(spec: PolicySpec) -> dict:
         "version": integer, "task": {"type": "string"}, "control_mode": {"type": "string"},
         "obs_mode": {"type": "string"}, "obs_dim": integer, "chunk_size": integer, "action_dim": integer,
         "denoise_steps": integer, "use_rgb": {"type": "boolean"}, "image_size": {"type": ["integer", "null"]},
-        "cameras": {"type": "array", "items": {"type": "string"}, "description": "the image fields an observation has"},
-        "prompt_required": {"type": "boolean"},
+        "cameras": {"type": "array", "items": {"type": "string"},
+                    "description": "the image fields an observation has: a VLA's camera names "
+                                   "(observation.images.<name>), or the small decoder's rgb"},
+        "prompt_required": {"type": "boolean", "description": "whether observation.prompt (the task instruction) "
+                                                              "is required"},
         "groups": {"type": "object", "additionalProperties": {"type": "array", "items": integer},
                    "description": "action dimensions of each noise group"},
         "exploration": {"type": "object", "properties": {"method": {"type": "string"}, "sigma": {"type": "number"}},

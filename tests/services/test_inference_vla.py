@@ -12,6 +12,7 @@ import time
 from contextlib import contextmanager
 
 import httpx
+import jsonschema
 import numpy as np
 import pytest
 import torch
@@ -91,6 +92,8 @@ def test_policy_lists_the_cameras_the_image_size_and_the_prompt(checkpoint, redi
     obs = obs["observation"]
     assert set(obs["required"]) == {"state", "images", "prompt"}
     assert obs["properties"]["images"]["required"] == list(CAMERAS)
+    described = spec["paths"]["/v1/policy"]["get"]["responses"]["200"]["content"]["application/json"]["schema"]
+    jsonschema.validate(meta, described)
 
 
 def test_act_with_images_and_a_prompt_answers_the_in_process_chunk(checkpoint, redis_url, redis_client):
