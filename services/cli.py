@@ -65,12 +65,14 @@ def _progress(total: int, desc: str) -> tqdm:
 
 
 def default_demo_dir(
-    task: str, control_mode: str, num: int, seed: int, source: str = "planner", action_noise: float = 0.0
-) -> Path:
+    task: str, control_mode: str, num: int, seed: int, source: str = "planner", action_noise: float = 0.0,
+    cameras: tuple[str, ...] = (), image_size: int = 64,
+) -> Path:  # fmt: skip
     """data/demos/<task>/<mode>-n<N>-seed<S>, with "-corrector" (and "-noise<s>") after the mode
-    for the scripted corrector's."""
+    for the scripted corrector's, and "-rgb<size>-<camera+camera>" for demos that record images."""
     tag = "" if source == "planner" else f"-{source}"
     tag += f"-noise{action_noise:g}" if action_noise > 0 else ""
+    tag += f"-rgb{image_size}-{'+'.join(cameras)}" if cameras else ""
     return Path("data/demos") / task / f"{control_mode}{tag}-n{num}-seed{seed}"
 
 
@@ -86,6 +88,9 @@ class DemosConfig:
     workers: int = 1
     source: str = "auto"  # planner | corrector | auto (the corrector for in-hand starts)
     action_noise: float = 0.0  # corrector only: executed pos/rot actions get this noise, labels do not (DART)
+    # record these cameras' RGB frames (base; hand: the wrist-camera Panda) at image_size, for VLA policies
+    cameras: tuple[str, ...] = ()
+    image_size: int = 64
     out: str | None = None  # default: data/demos/<task>/<mode>[-corrector]-n<N>-seed<S>
 
 
@@ -93,9 +98,11 @@ def run_demos(cfg: Flags[DemosConfig]) -> Path:
     """Generate successful demonstrations from ManiSkill's motion-planning solutions (or, for
     PlugCharger-v1's in-hand start, from its scripted corrector)."""
     demos = DemoConfig(task=cfg.task, num_demos=cfg.n, seed=cfg.seed, control_mode=cfg.control_mode,
-                       workers=cfg.workers, source=cfg.source, action_noise=cfg.action_noise)  # fmt: skip
+                       workers=cfg.workers, source=cfg.source, action_noise=cfg.action_noise, cameras=cfg.cameras,
+                       image_size=cfg.image_size)  # fmt: skip
     out = Path(cfg.out) if cfg.out else default_demo_dir(cfg.task, cfg.control_mode, cfg.n, cfg.seed,
-                                                         demos.resolved_source, demos.action_noise)  # fmt: skip
+                                                         demos.resolved_source, demos.action_noise, cfg.cameras,
+                                                         cfg.image_size)  # fmt: skip
     bar = _progress(cfg.n, f"demos {cfg.task}")
 
     def on_progress(ok: int, attempts: int) -> None:

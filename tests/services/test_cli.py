@@ -73,3 +73,12 @@ def test_awac_options_pass_through_the_learner_command_line():
                     "--actor-lr", "0.0001", "--prefetch"]  # fmt: skip
     assert tyro.cli(AWACOptions, args=argv) == opts
     assert AWACOptions().to_argv() == []
+
+
+def test_demos_that_record_images_get_a_folder_of_their_own():
+    from services.cli import DemosConfig, default_demo_dir
+
+    assert default_demo_dir("PushCube-v1", "pd_ee_delta_pose", 10, 0).name == "pd_ee_delta_pose-n10-seed0"
+    rgb = default_demo_dir("PushCube-v1", "pd_ee_delta_pose", 10, 0, cameras=("base", "hand"), image_size=64)
+    assert rgb.name == "pd_ee_delta_pose-rgb64-base+hand-n10-seed0"
+    assert tyro.cli(DemosConfig, args=["--cameras", "base", "hand", "--image-size", "96"]).cameras == ("base", "hand")
