@@ -3,6 +3,7 @@ ManiSkill), so it installs on a robot's computer next to its drivers.
 
     client = PolicyClient("http://127.0.0.1:8000", token=os.environ.get("STRUCTRL_API_TOKEN"))
     out = client.act(obs_state, explore=True)          # out.action: [C, D] chunk to execute
+    out = client.act(obs_state, images={"base": frame}, prompt="push the cube")  # pi0 / pi0.5
     client.send_transitions({...})                     # columnar chunk transitions, see the API
 
 `AsyncPolicyClient` has the same methods as coroutines. Requests travel as msgpack with raw
@@ -78,10 +79,23 @@ class _Codec:
         return data
 
     @staticmethod
-    def act_body(state, rgb, *, explore: bool, seed: int | None, instruction: str | None) -> dict:
+    def act_body(
+        state, rgb, *, explore: bool, seed: int | None, instruction: str | None,
+        images: dict[str, np.ndarray] | None = None, prompt: str | list[str] | None = None,
+    ) -> dict:  # fmt: skip
+        """The /act body. `images` maps a camera name to its frame ([H, W, 3] uint8, or [B, H, W, 3]
+        with a [B, S] state) and travels as `observation.images.<camera>`; `prompt` (one string, or
+        one per row) as `observation.prompt`. Images keep their dtype: the server names a wrong one
+        rather than the client casting a float frame to zeros."""
         obs: dict = {"state": np.asarray(state, np.float32)}
         if rgb is not None:
             obs["rgb"] = np.asarray(rgb, np.uint8)
+        if images is not None:
+            if not isinstance(images, dict):
+                raise TypeError(f"images must map a camera name to its frame, got {type(images).__name__}")
+            obs["images"] = {str(camera): np.asarray(frame) for camera, frame in images.items()}
+        if prompt is not None:
+            obs["prompt"] = prompt if isinstance(prompt, str) else [str(p) for p in prompt]
         if instruction is not None:
             obs["instruction"] = instruction
         body: dict = {"observation": obs, "explore": explore}
@@ -175,9 +189,15 @@ class PolicyClient:
             backoff.sleep()
         raise AssertionError("unreachable")
 
-    def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None) -> ActResult:
-        """A chunk for one observation ([S]) or a batch ([B, S])."""
-        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction)
+    def act(
+        self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None,
+        images: dict[str, np.ndarray] | None = None, prompt: str | list[str] | None = None,
+    ) -> ActResult:  # fmt: skip
+        """A chunk for one observation ([S]) or a batch ([B, S]). A policy with named cameras (pi0,
+        pi0.5: `policy()["cameras"]`) takes `images` by camera and a `prompt`; the small policy takes
+        `rgb` and `instruction` as before."""
+        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction,
+                                    images=images, prompt=prompt)  # fmt: skip
         return ActResult.from_payload(self._request("POST", "/act", body))
 
     def send_transitions(self, batch: dict) -> dict:
@@ -248,8 +268,12 @@ class AsyncPolicyClient:
             await backoff.sleep_async()
         raise AssertionError("unreachable")
 
-    async def act(self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None):
-        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction)
+    async def act(
+        self, state, rgb=None, *, explore: bool = True, seed: int | None = None, instruction=None,
+        images: dict[str, np.ndarray] | None = None, prompt: str | list[str] | None = None,
+    ) -> ActResult:  # fmt: skip
+        body = self._codec.act_body(state, rgb, explore=explore, seed=seed, instruction=instruction,
+                                    images=images, prompt=prompt)  # fmt: skip
         return ActResult.from_payload(await self._request("POST", "/act", body))
 
     async def send_transitions(self, batch: dict) -> dict:
