@@ -321,7 +321,7 @@ class QuickstartConfig:
     heldout_seed: int = 300_000
     videos: int = 2
     workers: int = 2
-    train_env_steps: int = 60_000  # 0 skips the RL stage
+    train_env_steps: int = 100_000  # 0 skips the RL stage
     method: str = "structrl"
     sigma: float | None = None  # the method preset's when None
     seed: int = 0  # of the demos, SFT and PPO: another seed is an independent run of the whole job
