@@ -319,8 +319,8 @@ class QuickstartConfig:
     # the SFT policy and the fine-tuned one are evaluated on the same eval_episodes seeds from here,
     # disjoint from the demos' seeds (0+) and from the training run's evaluation seeds (100000+)
     heldout_seed: int = 300_000
-    videos: int = 2
-    workers: int = 2
+    videos: int = 2  # of the SFT policy's held-out evaluation
+    workers: int = 2  # rollout workers (demos and PPO)
     train_env_steps: int = 100_000  # 0 skips the RL stage
     method: str = "structrl"
     sigma: float | None = None  # the method preset's when None
