@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from structrl.data.dataset import IMAGES_GROUP
 from structrl.data.io import atomic_dir, sha256_file
 from structrl.data.normalize import NormStats
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX
@@ -41,6 +42,7 @@ from structrl.envs.instructions import instruction
 from structrl.envs.maniskill import (
     FIXED_GRIPPER_COMMAND,
     IN_HAND_START_TASKS,
+    WRIST_CAMERA_ROBOT,
     EnvSpec,
     make_gym_env,
     sensor_order,
@@ -50,7 +52,6 @@ from structrl.envs.maniskill import (
 # Conversion may take a few extra steps per planned step; this cap only bounds a runaway.
 _RECORD_STEP_CAP = 2000
 DEMO_FILES = ("trajectory.h5", "trajectory.json", "stats.json")
-IMAGES_GROUP = "obs_images"  # traj_<i>/obs_images/<camera>
 IMAGE_GZIP_LEVEL = 4
 
 
@@ -202,7 +203,7 @@ class _Worker:
         spec = cfg.env_spec(backend="cpu")
         self.fixed_gripper = cfg.control_mode.endswith(FIXED_GRIPPER_SUFFIX)
 
-        def joint_env():
+        def joint_env(**robot):
             return gym.make(
                 cfg.task,
                 obs_mode="none",
@@ -210,10 +211,13 @@ class _Worker:
                 sim_backend="physx_cpu",
                 render_backend="none",
                 max_episode_steps=_RECORD_STEP_CAP,
+                **robot,
             )
 
         self.plan_env = _ActionLog(joint_env())
-        self.source_env = joint_env()
+        # the replay source carries the recorded env's robot (the wrist-camera Panda for "hand"):
+        # its state is copied into the target's, articulation by name
+        self.source_env = joint_env(**({"robot_uids": WRIST_CAMERA_ROBOT} if "hand" in cfg.cameras else {}))
         target, _ = make_gym_env(spec, max_episode_steps=_RECORD_STEP_CAP)
         self.target_env = _StepRecorder(target, cfg.cameras)
 
