@@ -89,3 +89,12 @@ class NormStats:
     @classmethod
     def load(cls, path: str | Path) -> NormStats:
         return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def pad_state(state: np.ndarray, width: int) -> np.ndarray:
+    """A normalised state [..., S] zero-padded to [..., width] (zero: the mean of the absent dims).
+    How a task's state enters a model trained on several tasks at its widest task's width."""
+    pad = width - state.shape[-1]
+    if pad < 0:
+        raise ValueError(f"a state of {state.shape[-1]} dims does not fit a width of {width}")
+    return np.pad(state, [(0, 0)] * (state.ndim - 1) + [(0, pad)]) if pad else state
