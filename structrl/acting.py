@@ -16,7 +16,7 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from structrl.data.normalize import NormStats
+from structrl.data.normalize import NormStats, pad_state
 from structrl.exploration import Sampled
 from structrl.flow import euler_sample
 from structrl.models.base import FlowModel, Observation
@@ -48,20 +48,28 @@ class EulerODE:
                        log_prob=torch.zeros(b, device=ctx.device), sigma=torch.zeros_like(x0))  # fmt: skip
 
 
-def model_input(stats: NormStats, obs: dict, device: torch.device | str) -> Observation:
+def model_input(
+    stats: NormStats, obs: dict, device: torch.device | str, *, state_dim: int | None = None
+) -> Observation:
     """A numpy observation batch as model input: "state" [N, S] (normalised here), and optionally
     "rgb" [N, H, W, 3] uint8 (the small decoder's one image), "images" {camera: [N, H, W, 3]
     uint8} (a VLA's cameras) and "prompt" (one string for the batch, or [N] strings), the keys
     `ChunkedEnv` observes in rgb mode. Images pass through unresized: the model family's one
-    preprocessing function (`structrl.models.vla.preprocess_images`) resizes them."""
+    preprocessing function (`structrl.models.vla.preprocess_images`) resizes them.
+
+    `state_dim` is the model's (`FlowModel.state_dim`): a wider one (a model trained on several
+    tasks, at its widest task's width) gets the normalised state zero-padded, as SFT padded it."""
     state = obs["state"]
     if state.shape[-1] != stats.obs_dim:
         raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {stats.obs_dim}")
+    normalised = stats.normalize_obs(state)
+    if state_dim is not None and state_dim > stats.obs_dim:
+        normalised = pad_state(normalised, state_dim)
     rgb, images = obs.get("rgb"), obs.get("images")
     if images is not None:
         images = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in images.items()}
     return Observation(
-        state=torch.from_numpy(stats.normalize_obs(state)).to(device),
+        state=torch.from_numpy(normalised).to(device),
         rgb=None if rgb is None else torch.from_numpy(rgb).to(device),
         images=images,
         prompt=_prompt(obs.get("prompt")),
@@ -114,5 +122,5 @@ def act(
 ) -> Acted:
     """encode -> sample -> unnormalise for a numpy observation batch (`model_input`'s keys; the
     caller sets grad mode)."""
-    ctx = model.encode(model_input(stats, obs, device))
+    ctx = model.encode(model_input(stats, obs, device, state_dim=model.state_dim))
     return Acted(sampler.sample(model, ctx, generator, explore=explore), stats)

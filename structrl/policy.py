@@ -32,10 +32,26 @@ class FlowPolicy:
         model = ckpt.build_model().to(device).eval()
         return cls(model=model, stats=ckpt.stats, config=ckpt.policy, device=torch.device(device))
 
+    def env_spec(self, **overrides):
+        """The `EnvSpec` this policy acts in: its task and control mode; a policy with named cameras
+        (a VLA) observes them rendered at its image size, and one trained on the rgb mode's state
+        vector (`PolicyConfig.obs_mode`) observes the rgb mode. `overrides`: other EnvSpec fields."""
+        from structrl.envs.maniskill import EnvSpec
+
+        cameras = tuple(getattr(self.model, "cameras", ()))
+        observed: dict = {}
+        if cameras or self.config.obs_mode == "rgb":
+            observed["obs_mode"] = "rgb"
+        if cameras:
+            observed["cameras"] = cameras
+        if self.model.image_size is not None:
+            observed["image_size"] = self.model.image_size
+        return EnvSpec(task=self.config.task, control_mode=self.config.control_mode, **{**observed, **overrides})
+
     def observation(self, obs: dict) -> Observation:
         """Numpy observation batch (state; rgb or named images and a prompt: `acting.model_input`) ->
         model input."""
-        return model_input(self.stats, obs, self.device)
+        return model_input(self.stats, obs, self.device, state_dim=self.model.state_dim)
 
     @torch.inference_mode()
     def act(self, obs: dict, *, generator: torch.Generator | None = None) -> np.ndarray:

@@ -11,6 +11,8 @@ A model exposes
 - `chunk_size`, `action_dim`, `action_groups`, `hidden_dim`, and `context_dim` (the width of
   `pooled(ctx)`, read by value heads and critics);
 - `image_size`: the side of the square RGB images `encode` reads (None: it reads the state only);
+- `state_dim`: the width of the normalised state `encode` reads; a model trained on several tasks
+  has its widest task's, and `structrl.acting.model_input` zero-pads a narrower task's state;
 - `config`: the family's config (a frozen dataclass with `to_dict()`), from which the model
   registry (`structrl.models.registry`) builds the model again; checkpoints store it.
 """
@@ -84,6 +86,7 @@ class FlowModel(nn.Module, abc.ABC):
     context_dim: int
     action_groups: ActionGroups
     image_size: int | None = None
+    state_dim: int | None = None
     config: Any
 
     @abc.abstractmethod

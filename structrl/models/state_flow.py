@@ -99,6 +99,7 @@ class TransformerFlow(FlowModel):
         self.hidden_dim = w
         self.context_dim = w
         self.image_size = config.image_size if config.use_rgb else None
+        self.state_dim = config.state_dim
         self.action_groups = config.action_groups
         if self.action_groups.action_dim != config.action_dim:
             raise ValueError(f"action groups cover {self.action_groups.action_dim} dims, model has {config.action_dim}")

@@ -186,6 +186,7 @@ class Pi0Flow(FlowModel):
         self.hidden_dim = config.expert.width
         self.context_dim = config.vlm.width if config.pi05 else config.expert.width
         self.image_size = config.vision.image_size
+        self.state_dim = config.state_dim
         self.cameras = config.cameras
         self.tokenizer = make_tokenizer(config.tokenizer)
         if self.tokenizer.vocab_size > config.vocab_size:
