@@ -5,11 +5,12 @@ registry builds it (`build_model("pi0", config)`). This package imports transfor
 model is built.
 """
 
-from structrl.models.vla.config import GemmaSpec, Pi0Config, VisionSpec, vla_preset
+from structrl.models.vla.config import VLA_PRESETS, GemmaSpec, Pi0Config, VisionSpec, preset_family, vla_preset
 from structrl.models.vla.pi0 import Pi0Flow, Pi05Flow, PrefixContext, preprocess_images, time_embedding
 from structrl.models.vla.prompt import WordTokenizer, make_tokenizer, tokenize_prompts, word_vocabulary
 
 __all__ = [
+    "VLA_PRESETS",
     "GemmaSpec",
     "Pi0Config",
     "Pi0Flow",
@@ -19,6 +20,7 @@ __all__ = [
     "WordTokenizer",
     "make_tokenizer",
     "preprocess_images",
+    "preset_family",
     "time_embedding",
     "tokenize_prompts",
     "vla_preset",

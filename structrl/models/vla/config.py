@@ -175,25 +175,34 @@ class Pi0Config:
         return out
 
 
+# The named configurations of `vla_preset`: "pi0" / "pi05" at the real sizes (random weights until
+# a checkpoint is imported); "pi0-tiny" / "pi05-tiny", a few layers of small width over 64x64 images.
+VLA_PRESETS: dict[str, dict[str, Any]] = {
+    "pi0": {},
+    "pi05": {"pi05": True, "max_token_len": 200},
+    "pi0-tiny": {"chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT, "max_token_len": 16},
+    "pi05-tiny": {"pi05": True, "chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT,
+                  "max_token_len": 64},
+}  # fmt: skip
+
+
+def preset_family(name: str) -> str:
+    """The model family ("pi0" or "pi05") of a named preset."""
+    if name not in VLA_PRESETS:
+        raise ValueError(f"unknown VLA preset {name!r}; known: {', '.join(VLA_PRESETS)}")
+    return "pi05" if VLA_PRESETS[name].get("pi05", False) else "pi0"
+
+
 def vla_preset(name: str, **overrides: Any) -> Pi0Config:
-    """A named configuration with `overrides` (fields of `Pi0Config`).
+    """A named configuration (`VLA_PRESETS`) with `overrides` (fields of `Pi0Config`).
 
     "pi0" / "pi05": the real sizes (random weights until a checkpoint is imported);
     "pi0-tiny" / "pi05-tiny": a few layers of small width over 64x64 images, built in well under a
     second on a CPU (action_dim, state_dim and a tokenizer still come from the caller), with a
     vocabulary the size of the tokenizer's unless `vocab_size` is given.
     """
-    presets: dict[str, dict[str, Any]] = {
-        "pi0": {},
-        "pi05": {"pi05": True, "max_token_len": 200},
-        "pi0-tiny": {"chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT,
-                     "max_token_len": 16},
-        "pi05-tiny": {"pi05": True, "chunk_size": 5, "vision": TINY_VISION, "vlm": TINY_VLM, "expert": TINY_EXPERT,
-                      "max_token_len": 64},
-    }  # fmt: skip
-    if name not in presets:
-        raise ValueError(f"unknown VLA preset {name!r}; known: {', '.join(presets)}")
-    base = presets[name]
+    preset_family(name)  # an unknown name is an error naming the known ones
+    base = VLA_PRESETS[name]
     missing = [n for n in ("action_dim", "state_dim") if n not in overrides]
     if missing:
         raise ValueError(f"VLA preset {name!r} needs {', '.join(missing)}")
