@@ -5,7 +5,8 @@ A checkpoint is a directory, written atomically:
   extra.safetensors      optional: tensors stored beside the model under their owner's names
                          (an RL agent's noise and value heads, see `structrl.agent`)
   config.json            {"format": 2, "family": <model family>, "model": <the family's config>,
-                          "policy": {...}, "step": k, "extra": {...}}
+                          "policy": {...}, "step": k, "extra": {...}}; an SFT checkpoint's
+                          extra.tasks has each task's instruction and statistics (multi-task SFT)
   stats.json             NormStats
   train_state.safetensors + train_state.json   optional: optimiser tensors / scalars, RNG state
 Nothing here is pickled: optimiser state is flattened into tensors and JSON scalars.
@@ -17,6 +18,7 @@ model.safetensors; they are read as the tensors that are not the model's own.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,6 +65,22 @@ class Checkpoint:
     extra: dict = field(default_factory=dict)
     extra_weights: dict[str, torch.Tensor] = field(default_factory=dict)  # stored beside the model
     path: Path | None = None
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        """The tasks the model was trained on (an SFT checkpoint's `extra["tasks"]`, else its policy's)."""
+        return tuple(self.extra.get("tasks") or ()) or (self.policy.task,)
+
+    def for_task(self, task: str) -> Checkpoint:
+        """This checkpoint as the policy of one of its tasks: that task's `PolicyConfig.task` and its
+        normalisation statistics (multi-task SFT normalises each task with its own)."""
+        if task == self.policy.task:
+            return self
+        entry = (self.extra.get("tasks") or {}).get(task)
+        if entry is None:
+            raise CheckpointError(f"checkpoint {self.path} was trained on {', '.join(self.tasks)}, not {task}")
+        stats = NormStats.from_dict(entry["stats"])
+        return dataclasses.replace(self, policy=dataclasses.replace(self.policy, task=task), stats=stats)
 
     def build_model(self) -> FlowModel:
         """The flow model with its weights (through the model registry)."""
