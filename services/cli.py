@@ -48,7 +48,7 @@ from services.process import Stopped, stop_on_signals
 from structrl import dilution
 from structrl.checkpoint import load_checkpoint
 from structrl.data.demos import DemoConfig, generate_demos
-from structrl.envs.maniskill import TASK_HORIZONS, EnvSpec
+from structrl.envs.maniskill import TASK_HORIZONS
 from structrl.evaluation import evaluate
 from structrl.policy import FlowPolicy
 from structrl.sft import ModelSize, SFTConfig, train_sft
@@ -124,15 +124,15 @@ def run_demos(cfg: Flags[DemosConfig]) -> Path:
 
 # ---------------------------------------------------------------------------- sft
 def run_sft(cfg: Flags[SFTConfig]) -> Path:
-    """Few-shot SFT: flow-matching behaviour cloning of a flow policy on demonstrations (resumes by default)."""
-    bar = _progress(cfg.steps, "sft")
-    started = False
+    """Few-shot SFT: flow-matching behaviour cloning of a flow policy (the small decoder, or a pi0 / pi0.5
+    preset with --policy) on the demonstrations of one task or several (resumes by default)."""
+    bar: tqdm | None = None  # made at the first step: an input refused before it prints only the error
 
     def on_step(p) -> None:
-        nonlocal started
-        if not started:
+        nonlocal bar
+        if bar is None:
+            bar = _progress(cfg.steps, "sft")
             bar.n = p.step - 1
-            started = True
         bar.update(1)
         if p.step % 20 == 0:
             bar.set_postfix(loss=f"{p.loss:.4f}", lr=f"{p.lr:.1e}")
@@ -140,7 +140,8 @@ def run_sft(cfg: Flags[SFTConfig]) -> Path:
     try:
         path = train_sft(cfg, on_step=on_step)
     finally:
-        bar.close()
+        if bar is not None:
+            bar.close()
     print(f"checkpoint: {path}")
     return path
 
@@ -153,6 +154,7 @@ class EvalConfig:
     checkpoint: str
     episodes: int = 50
     seed: int = 100_000  # evaluation seeds are seed, seed+1, ... (disjoint from demo seeds)
+    task: str | None = None  # a multi-task checkpoint's task to evaluate (default: its first)
     videos: int = 0  # record the first N episodes: an MP4 each at the control frequency, and a grid of them
     out: str | None = None  # JSON report path; default: <checkpoint>/eval.json
     max_episode_steps: int | None = None
@@ -168,15 +170,13 @@ class EvalConfig:
 def run_eval(cfg: Flags[EvalConfig]) -> dict:
     """Evaluate a checkpoint's deterministic policy on N fixed seeds."""
     ckpt = load_checkpoint(cfg.checkpoint)
+    if cfg.task is not None:
+        ckpt = ckpt.for_task(cfg.task)
     policy = FlowPolicy.from_checkpoint(ckpt, device=cfg.device)
     if cfg.denoise_steps is not None:
         policy.config = dataclasses.replace(policy.config, denoise_steps=cfg.denoise_steps)
-    spec = EnvSpec(
-        task=policy.config.task,
-        control_mode=policy.config.control_mode,
-        max_episode_steps=cfg.max_episode_steps,
-        backend="cpu",
-    )
+    # the policy's observation: a VLA's cameras rendered at its image size, and its task's prompt
+    spec = policy.env_spec(max_episode_steps=cfg.max_episode_steps, backend="cpu")
     out = Path(cfg.out) if cfg.out else Path(ckpt.path) / "eval.json"
     bar = _progress(cfg.episodes, f"eval {spec.task}")
     wins = 0
@@ -229,7 +229,7 @@ def run_dilution(cfg: Flags[DilutionRunConfig]) -> dict:
     """The structured-noise dilution study on an SFT checkpoint (paper Tables A2/A3)."""
     ckpt = load_checkpoint(cfg.checkpoint)
     policy = FlowPolicy.from_checkpoint(ckpt)
-    spec = EnvSpec(task=policy.config.task, control_mode=policy.config.control_mode, backend="cpu")
+    spec = policy.env_spec(backend="cpu")
     obs = dilution.collect_observations(policy, spec, cfg.study.num_obs, seed=100_000 + cfg.study.seed)
     results = dilution.run_dilution(policy.model, policy.observation(obs), policy.config.denoise_steps, cfg.study)
     results["checkpoint"] = str(ckpt.path)

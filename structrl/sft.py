@@ -3,13 +3,22 @@
 `train_sft` is a plain loop: it reads demos, trains, and writes checkpoints; it reports progress
 through a callback and never prints. Resuming reloads weights, optimiser, step and RNG state,
 so a resumed run continues exactly where the interrupted one stopped.
+
+The policy is the small decoder ("transformer_flow", sized by `ModelSize`) or a VLA preset
+(`structrl.models.vla.VLA_PRESETS`: pi0-tiny, pi05-tiny, pi0, pi05) built through the model
+registry; both train on the same loss (`structrl.flow.flow_matching_loss`) in the same loop, a
+VLA's observation adding each pair's camera frames and its task's instruction as the prompt
+(the model's own `preprocess_images` takes the frames to its input). Several demo directories
+(a VLA only: the small decoder reads no instruction) train one multi-task policy: every task is
+normalised with its own statistics (`SFTData`), its state zero-padded to the widest task's, and
+the checkpoint records each task's statistics (`Checkpoint.for_task`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from functools import partial
 from pathlib import Path
 
@@ -25,12 +34,16 @@ from structrl.checkpoint import (
     load_weights_strict,
     save_checkpoint,
 )
-from structrl.data.dataset import load_demos, make_chunk_batch
+from structrl.data.dataset import ChunkBatch, DemoSet, load_demos, make_chunk_batch
+from structrl.data.normalize import NormStats
 from structrl.flow import flow_matching_loss, sample_flow_time
-from structrl.models.base import Observation
-from structrl.models.registry import build_model
+from structrl.models.base import FlowModel, Observation
+from structrl.models.registry import DEFAULT_FAMILY, build_model
 from structrl.models.state_flow import FlowModelConfig
+from structrl.models.vla import VLA_PRESETS, WordTokenizer, preset_family, vla_preset, word_vocabulary
 from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, save_as_latest
+
+SMALL_POLICY = DEFAULT_FAMILY  # the small decoder's family name is also its --policy name
 
 
 @dataclass(frozen=True)
@@ -42,9 +55,16 @@ class ModelSize:
 
 @dataclass(frozen=True)
 class SFTConfig:
-    demos: str = "data/demos/PushCube-v1"
+    demos: tuple[str, ...] = ("data/demos/PushCube-v1",)
+    """Demo directories (or ManiSkill .h5 files); several train one multi-task VLA, whose first task
+    is the checkpoint's default."""
     out_dir: str = "runs/sft/PushCube-v1"
-    chunk_size: int = 5
+    policy: str = SMALL_POLICY
+    """transformer_flow (the small decoder, sized by --model.*) or a VLA preset: pi0-tiny, pi05-tiny,
+    pi0, pi05 (random weights; the demos must record camera frames)."""
+    image_size: int | None = None  # a VLA's image side (None: the preset's); the demos are recorded at it
+    train_vlm: bool = False  # a VLA: train the vision tower and language model too (default: frozen)
+    chunk_size: int = 5  # every family's (a VLA preset's own, e.g. pi0's 50, is replaced by it)
     denoise_steps: int = 4
     model: ModelSize = field(default_factory=ModelSize)
     steps: int = 3000
@@ -58,10 +78,23 @@ class SFTConfig:
     seed: int = 0
     max_demos: int | None = None  # use only the first N demos (few-shot)
     action_norm: str = "none"  # "none": controller units in [-1, 1]; "zscore": demo mean/std
-    obs_noise: float = 0.0  # std of Gaussian noise on the normalised state per training sample
+    obs_noise: float = 0.0  # std of Gaussian noise on the normalised state per training sample (padded dims too)
     resume: bool = True
 
     def __post_init__(self) -> None:
+        if isinstance(self.demos, str):  # one directory, as a Python caller may pass it
+            object.__setattr__(self, "demos", (self.demos,))
+        object.__setattr__(self, "demos", tuple(self.demos))
+        if not self.demos:
+            raise ValueError("SFTConfig.demos needs at least one demo directory")
+        if self.policy != SMALL_POLICY and self.policy not in VLA_PRESETS:
+            raise ValueError(f"SFTConfig.policy must be {SMALL_POLICY} or a VLA preset ({', '.join(VLA_PRESETS)}), "
+                             f"got {self.policy!r}")  # fmt: skip
+        if len(self.demos) > 1 and not self.is_vla:
+            raise ValueError(f"SFTConfig.demos: several demo directories train a multi-task VLA (--policy "
+                             f"{', '.join(VLA_PRESETS)}); {SMALL_POLICY} reads no instruction")  # fmt: skip
+        if self.image_size is not None and not self.is_vla:
+            raise ValueError(f"SFTConfig.image_size sizes a VLA's images; {SMALL_POLICY} reads the state")
         for name in ("chunk_size", "denoise_steps", "steps", "batch_size", "checkpoint_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SFTConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -77,6 +110,15 @@ class SFTConfig:
     @property
     def checkpoint_dir(self) -> Path:
         return Path(self.out_dir) / "checkpoints"
+
+    @property
+    def is_vla(self) -> bool:
+        return self.policy != SMALL_POLICY
+
+    @property
+    def family(self) -> str:
+        """The model registry's family of `policy`."""
+        return preset_family(self.policy) if self.is_vla else SMALL_POLICY
 
 
 def lr_factor(step: int, cfg: SFTConfig) -> float:
@@ -94,34 +136,167 @@ class SFTProgress:
     lr: float
 
 
-def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None = None) -> Path:
-    """Train (or resume) and return the final checkpoint directory."""
-    demos = load_demos(cfg.demos, max_trajectories=cfg.max_demos)
-    if demos.task is None or demos.control_mode is None:
-        raise ValueError(f"{cfg.demos} does not say which task and control mode it was recorded in")
+@dataclass
+class TaskDemos:
+    """One task's demonstrations (every directory of that task) and its own statistics."""
+
+    task: str
+    demos: DemoSet
+    stats: NormStats
+    paths: list[str]
+
+
+@dataclass
+class SFTData:
+    """The pairs SFT samples from (every task's, each normalised with its own statistics and,
+    for a VLA, its state zero-padded to `state_dim`) and what the model is built for."""
+
+    batch: ChunkBatch
+    tasks: list[TaskDemos]  # in --demos order: the first is the checkpoint's task
+    control_mode: str
+    state_dim: int
+    action_dim: int
+    obs_mode: str  # the recorded mode: "rgb" demos hold the rgb mode's state vector
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return self.tasks[0].demos.cameras
+
+    @property
+    def image_size(self) -> int | None:
+        return self.tasks[0].demos.image_size
+
+    def task_record(self) -> dict:
+        """What the checkpoint records of each task (`Checkpoint.tasks`, `Checkpoint.for_task`)."""
+        return {t.task: {"instruction": t.demos.instruction, "stats": t.stats.to_dict(), "demos": t.paths,
+                         "num_demos": len(t.demos.trajectories)} for t in self.tasks}  # fmt: skip
+
+
+def load_sft_data(cfg: SFTConfig) -> SFTData:
+    """Every --demos directory, grouped by task and checked against the policy: one control mode;
+    for a VLA, camera frames of the same cameras everywhere (`check_vla_inputs` the image size)."""
+    by_task: dict[str, TaskDemos] = {}
+    modes: dict[str, str] = {}
+    for path in cfg.demos:
+        demos = load_demos(path, max_trajectories=cfg.max_demos, images=cfg.is_vla)
+        if demos.task is None or demos.control_mode is None:
+            raise ValueError(f"{path} does not say which task and control mode it was recorded in")
+        modes[path] = demos.control_mode
+        if cfg.is_vla:
+            _check_images(cfg, path, demos, first=next(iter(by_task.values()), None))
+        if demos.task in by_task:  # a second directory of the task: its statistics cover both
+            t = by_task[demos.task]
+            merged = DemoSet(t.demos.trajectories + demos.trajectories, t.demos.stats, t.demos.meta)
+            trajs = merged.trajectories
+            fitted = NormStats.fit(np.concatenate([x.obs[: len(x.actions)] for x in trajs]),
+                                   np.concatenate([x.actions for x in trajs]))  # fmt: skip
+            by_task[demos.task] = TaskDemos(demos.task, merged, fitted, [*t.paths, str(path)])
+        else:
+            by_task[demos.task] = TaskDemos(demos.task, demos, demos.stats, [str(path)])
+    if len(set(modes.values())) > 1:
+        raise ValueError("SFTConfig.demos: every directory must share one control mode, got "
+                         + ", ".join(f"{p}: {m}" for p, m in modes.items()))  # fmt: skip
+    tasks = [replace(t, stats=t.stats.with_action_norm(cfg.action_norm)) for t in by_task.values()]
+    widths = {t.stats.action_dim for t in tasks}
+    if len(widths) > 1:
+        raise ValueError(f"SFTConfig.demos: the tasks' action widths differ ({sorted(widths)})")
+    state_dim = max(t.stats.obs_dim for t in tasks)
+    pad_to = state_dim if cfg.is_vla else None
+    batches = [make_chunk_batch(replace(t.demos, stats=t.stats), cfg.chunk_size, state_dim=pad_to) for t in tasks]
+    first = tasks[0].demos
+    recorded = first.meta.get("env_info", {}).get("env_kwargs", {}).get("obs_mode")
+    return SFTData(batch=ChunkBatch.concatenate(batches), tasks=tasks, control_mode=first.control_mode,
+                   state_dim=state_dim, action_dim=widths.pop(), obs_mode="rgb" if recorded == "rgb" else "state")
+
+
+def _check_images(cfg: SFTConfig, path: str, demos: DemoSet, *, first: TaskDemos | None) -> None:
+    if not demos.has_images:
+        raise ValueError(f"--policy {cfg.policy} reads camera images; {path} records none (record them with "
+                         "`structrl demos --cameras base hand --image-size 64`)")  # fmt: skip
+    if demos.instruction is None:
+        raise ValueError(f"--policy {cfg.policy} reads the task's instruction; {path} names none")
+    if first is not None and demos.cameras != first.demos.cameras:
+        raise ValueError(f"SFTConfig.demos: {path} records cameras {list(demos.cameras)}, {first.paths[0]} "
+                         f"{list(first.demos.cameras)}; every directory must record the same cameras")  # fmt: skip
+    if first is not None and demos.image_size != first.demos.image_size:
+        raise ValueError(f"SFTConfig.demos: {path} records {demos.image_size} px images, {first.paths[0]} "
+                         f"{first.demos.image_size} px; every directory must record one image size")  # fmt: skip
+
+
+def model_config(cfg: SFTConfig, data: SFTData):
+    """The config of the model `cfg.policy` names, for the data's widths and action groups."""
     from structrl.envs.groups import action_groups
 
-    groups = action_groups(demos.control_mode)
-    demos.stats = demos.stats.with_action_norm(cfg.action_norm)
-    batch = make_chunk_batch(demos, cfg.chunk_size)
-    obs = torch.from_numpy(batch.obs)
-    chunks = torch.from_numpy(batch.chunks)
-    pad = torch.from_numpy(batch.pad_mask)
+    groups = action_groups(data.control_mode).to_dict()
+    if not cfg.is_vla:
+        size = cfg.model
+        return FlowModelConfig(state_dim=data.state_dim, action_dim=data.action_dim, chunk_size=cfg.chunk_size,
+                               width=size.width, depth=size.depth, heads=size.heads, groups=groups)  # fmt: skip
+    from structrl.envs.instructions import TASK_INSTRUCTIONS
 
-    family = "transformer_flow"  # the decoder ModelSize sizes
-    model_cfg = FlowModelConfig(
-        state_dim=obs.shape[-1],
-        action_dim=chunks.shape[-1],
-        chunk_size=cfg.chunk_size,
-        width=cfg.model.width,
-        depth=cfg.model.depth,
-        heads=cfg.model.heads,
-        groups=groups.to_dict(),
-    )
-    policy_cfg = PolicyConfig(task=demos.task, control_mode=demos.control_mode, denoise_steps=cfg.denoise_steps)
+    instructions = [*TASK_INSTRUCTIONS.values(), *(t.demos.instruction for t in data.tasks)]
+    words = word_vocabulary(instructions, pi05=cfg.family == "pi05")
+    config = vla_preset(cfg.policy, action_dim=data.action_dim, state_dim=data.state_dim, chunk_size=cfg.chunk_size,
+                        cameras=data.cameras, groups=groups, freeze_vlm=not cfg.train_vlm,
+                        tokenizer=WordTokenizer(words).spec())  # fmt: skip
+    if cfg.image_size is not None:
+        config = replace(config, vision=replace(config.vision, image_size=cfg.image_size))
+    if data.image_size != config.vision.image_size:
+        raise ValueError(f"--policy {cfg.policy} reads {config.vision.image_size} px images, the demos are "
+                         f"{data.image_size} px: record them with --image-size {config.vision.image_size}, or pass "
+                         f"--image-size {data.image_size}")  # fmt: skip
+    return config
+
+
+def check_prompts(model: FlowModel, data: SFTData) -> None:
+    """Every task's instruction tokenizes within the model's budget (pi0.5 counts its state)."""
+    check = getattr(model, "check_prompt", None)
+    if check is None:
+        return
+    start = 0
+    for t in data.tasks:
+        try:
+            check(t.demos.instruction, data.batch.obs[start])
+        except ValueError as e:
+            raise ValueError(f"{t.task}'s instruction {t.demos.instruction!r}: {e}") from None
+        start += sum(len(x.actions) for x in t.demos.trajectories)
+
+
+class PairSampler:
+    """The model input of sampled pairs: the state, and for a VLA the frames and the prompts."""
+
+    def __init__(self, batch: ChunkBatch, *, vla: bool) -> None:
+        self.obs = torch.from_numpy(batch.obs)
+        self.chunks = torch.from_numpy(batch.chunks)
+        self.pad = torch.from_numpy(batch.pad_mask)
+        self.images = {c: torch.from_numpy(x) for c, x in batch.images.items()} if vla else None
+        self.prompts = batch.prompts if vla else None
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+    def observation(self, idx: torch.Tensor, state: torch.Tensor) -> Observation:
+        if self.images is None:
+            return Observation(state=state)
+        rows = idx.numpy()
+        return Observation(state=state, images={c: x[idx] for c, x in self.images.items()},
+                           prompt=[str(p) for p in self.prompts[rows]])  # fmt: skip
+
+
+def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None = None) -> Path:
+    """Train (or resume) and return the final checkpoint directory. Every input is checked before
+    anything is written: a bad one is a ValueError naming it."""
+    data = load_sft_data(cfg)
+    family, model_cfg = cfg.family, model_config(cfg, data)
+    primary = data.tasks[0]
+    policy_cfg = PolicyConfig(task=primary.task, control_mode=data.control_mode, denoise_steps=cfg.denoise_steps,
+                              obs_mode=data.obs_mode)  # fmt: skip
+    samples = PairSampler(data.batch, vla=cfg.is_vla)
     torch.manual_seed(cfg.seed)
     model = build_model(family, model_cfg)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    check_prompts(model, data)
+    params = [p for p in model.parameters() if p.requires_grad]  # a frozen VLM is not the optimiser's
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
 
@@ -144,29 +319,30 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     def save(at: int) -> Path:
         tensors, opt_scalars = optimizer_tensors(optimizer, "opt/")
         tensors[GENERATOR] = generator.get_state()
-        extra = {"sft": _jsonable(asdict(cfg)), "num_demos": len(demos.trajectories), "num_pairs": len(obs)}
-        write = partial(save_checkpoint, model=model, policy=policy_cfg, stats=demos.stats, step=at, extra=extra,
+        extra = {"sft": _jsonable(asdict(cfg)), "num_demos": sum(len(t.demos.trajectories) for t in data.tasks),
+                 "num_pairs": len(samples), "tasks": data.task_record()}  # fmt: skip
+        write = partial(save_checkpoint, model=model, policy=policy_cfg, stats=primary.stats, step=at, extra=extra,
                         train_tensors=tensors, train_scalars={"optimizer": opt_scalars})  # fmt: skip
         return save_as_latest(cfg.checkpoint_dir, at, write)
 
     model.train()
-    n = len(obs)
+    n = len(samples)
     last = None
     while step < cfg.steps:
         for g in optimizer.param_groups:
             g["lr"] = cfg.lr * lr_factor(step, cfg)
         idx = torch.randint(0, n, (cfg.batch_size,), generator=generator)
-        x0 = chunks[idx]
+        x0 = samples.chunks[idx]
         x1 = torch.randn(x0.shape, generator=generator)
         t = sample_flow_time(len(idx), generator=generator)
-        state = obs[idx]
+        state = samples.obs[idx]
         if cfg.obs_noise > 0:  # states near, not on, the demos: fewer compounding errors off them
             state = state + cfg.obs_noise * torch.randn(state.shape, generator=generator)
-        ctx = model.encode(Observation(state=state))
-        loss = flow_matching_loss(model, ctx, x0, x1=x1, t=t, mask=pad[idx]).mean()
+        ctx = model.encode(samples.observation(idx, state))
+        loss = flow_matching_loss(model, ctx, x0, x1=x1, t=t, mask=samples.pad[idx]).mean()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
         optimizer.step()
         step += 1
         if on_step is not None:
