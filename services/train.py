@@ -156,6 +156,11 @@ class Trainer:
         self.cfg = cfg
         self.log = log
         ckpt = load_checkpoint(cfg.checkpoint)  # fails early on a bad checkpoint
+        if ckpt.policy.obs_mode != "state":
+            cameras = getattr(ckpt.model_config, "cameras", ())
+            reads = f"cameras {list(cameras)} and a prompt" if cameras else "the rgb mode's observation"
+            raise ValueError(f"{cfg.checkpoint}: a {ckpt.family} policy that reads {reads}; PPO's rollout segments "
+                             "carry the state vector only (train a state policy, or evaluate this one)")  # fmt: skip
         self.task = ckpt.policy.task
         preset = TASKS[self.task]
         self.env = EnvSpec(

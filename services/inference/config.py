@@ -30,6 +30,7 @@ class ServeConfig:
     websocket protocol at / on the same port."""
 
     checkpoint: str | None = None  # an SFT or agent checkpoint directory
+    task: str | None = None  # a multi-task checkpoint's task to serve, with its statistics (default: its first)
     run: str | None = None  # follow this training run's weights (its run id)
     host: str = "127.0.0.1"
     port: int = 8000
@@ -60,6 +61,8 @@ class ServeConfig:
             check_name("--run", self.run)
         if self.replay is not None:
             check_name("--replay", self.replay)
+        if self.task is not None and self.checkpoint is None:
+            raise ValueError("--task picks one of a checkpoint's tasks; it needs --checkpoint")
         if self.sigma is not None and self.method is None:
             raise ValueError("--sigma needs --method")
         if not 1 <= self.port <= 65535 and self.port != 0:

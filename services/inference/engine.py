@@ -25,6 +25,7 @@ import torch
 from services.inference.schema import ActRequest, PolicySpec
 from structrl.acting import act
 from structrl.agent import Agent
+from structrl.data.normalize import pad_state
 from structrl.models.registry import DEFAULT_FAMILY
 from structrl.rng import RowGenerators
 
@@ -59,7 +60,9 @@ def policy_spec(agent: Agent) -> PolicySpec:
     model_check = getattr(model, "check_prompt", None)
 
     def check_prompt(prompt: str, state: np.ndarray) -> None:
-        model_check(prompt, stats.normalize_obs(state[None].astype(np.float32))[0])
+        # the state as encode sees it: normalised, and zero-padded to a multi-task model's width
+        row = stats.normalize_obs(state[None].astype(np.float32))
+        model_check(prompt, pad_state(row, max(model.state_dim or 0, stats.obs_dim))[0])
 
     return PolicySpec(
         obs_dim=stats.obs_dim,

@@ -38,10 +38,12 @@ TOKEN_ENV = "STRUCTRL_API_TOKEN"
 def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
     from services.presets import method
     from structrl.agent import Agent
+    from structrl.checkpoint import load_checkpoint
 
     if cfg.checkpoint is not None:
         exploration = method(cfg.method, cfg.sigma) if cfg.method else None
-        return Agent.from_checkpoint(cfg.checkpoint, exploration), 0
+        ckpt = load_checkpoint(cfg.checkpoint)
+        return Agent.from_checkpoint(ckpt if cfg.task is None else ckpt.for_task(cfg.task), exploration), 0
     assert store is not None
     deadline = time.monotonic() + cfg.wait_for_weights_s
     while store.latest_version() is None:
