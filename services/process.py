@@ -1,9 +1,18 @@
-"""What every service process sets once, at its start: torch's threads and how it stops.
+"""What every service process sets once, at its start: torch's threads, the C heap's policy, and
+how it stops.
 
 `init_process` is called first thing by each composition root (`structrl serve`, `structrl awac`)
 and by each Ray actor's constructor (rollout worker, PPO learner, evaluator: Ray starts each in a
 process of its own), never by library code, which leaves the process's settings alone. The
 inference engine's model thread also sets its own count: torch keeps that count per thread.
+
+It also tells glibc's malloc to keep freed memory (`keep_freed_memory`): torch's CPU tensors come
+from malloc, and a training step allocates and frees the same megabytes every step. With glibc's
+defaults a large block is mapped fresh on each allocation, or the heap is trimmed back when the
+step's tensors are freed, so the next step pays a page fault for every 4 KiB it writes (on a
+2-vCPU VM ~600-1500 faults and 2-5 ms of an 18-30 ms AWAC critic update). Keeping blocks below
+32 MiB in the heap and not trimming it below 128 MiB free makes them reused instead; the cost is
+that a process holds on to up to 128 MiB it freed.
 
 `stop_on_signals` is how a command stops when asked to: SIGTERM (systemd, `docker stop`,
 `structrl stack down`, a supervisor) and SIGINT (Ctrl-C) both raise `Stopped` in the main thread,
@@ -27,6 +36,7 @@ inside `StopSignals.shielded()` for the same reason.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import threading
@@ -35,14 +45,30 @@ from collections.abc import Iterator
 import torch
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+MMAP_THRESHOLD = 32 << 20  # glibc's largest allowed value on 64-bit systems
+TRIM_THRESHOLD = 128 << 20
 
 
 def init_process(*, torch_threads: int) -> None:
     """Use `torch_threads` threads for torch's CPU kernels in this process (1 for the small policy:
-    several processes share the cores)."""
+    several processes share the cores) and keep freed memory in the C heap (`keep_freed_memory`)."""
     if torch_threads < 1:
         raise ValueError(f"torch_threads must be >= 1, got {torch_threads}")
     torch.set_num_threads(torch_threads)
+    keep_freed_memory()
+
+
+def keep_freed_memory() -> bool:
+    """glibc: serve blocks below MMAP_THRESHOLD from the heap and trim it only past TRIM_THRESHOLD
+    free (see the module's docstring). False, changing nothing, where the C library has no
+    mallopt (macOS, Windows)."""
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    mallopt.argtypes, mallopt.restype = (ctypes.c_int, ctypes.c_int), ctypes.c_int
+    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
 
 
 class Stopped(KeyboardInterrupt):
@@ -164,4 +190,12 @@ def keep_signal_handlers() -> Iterator[None]:
                 signal.signal(s, handler)
 
 
-__all__ = ["SIGNALS", "StopSignals", "Stopped", "init_process", "keep_signal_handlers", "stop_on_signals"]
+__all__ = [
+    "SIGNALS",
+    "StopSignals",
+    "Stopped",
+    "init_process",
+    "keep_freed_memory",
+    "keep_signal_handlers",
+    "stop_on_signals",
+]
