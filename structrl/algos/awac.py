@@ -25,6 +25,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from structrl.algos.chunk_gru import gru_final_hidden
+
 
 @dataclass(frozen=True)
 class AWACConfig:
@@ -130,8 +132,10 @@ class ChunkCritic(nn.Module):
         x = torch.cat([s, h[-1]], dim=-1)
         return self.q_heads[0](x).squeeze(-1), self.q_heads[1](x).squeeze(-1)
 
-    # The learner's path: the same values as `v` and `q`, with each piece computed once and the
-    # twin heads in one matrix product (tests/test_awac.py holds the two paths equal).
+    # The learner's path: the same values as `v` and `q`, with each piece computed once, the
+    # twin heads in one matrix product and the chunk encoder through `gru_final_hidden` (the same
+    # parameters as `nn.GRU`'s, so checkpoints are unchanged); tests/test_awac.py holds the two
+    # paths equal, tests/test_chunk_gru.py this one to two separately built Q networks.
     def embed(self, inputs: torch.Tensor) -> torch.Tensor:
         """The state embedding [N, hidden] of inputs [N, feature_dim + state_dim] (features, then state)."""
         return self.trunk(inputs)
@@ -141,9 +145,11 @@ class ChunkCritic(nn.Module):
         return self.value(embedding).squeeze(-1)
 
     def twin_q(self, embedding: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
-        """[B, 2]: (Q1, Q2) from `embed`'s output and chunks [B, C, D], both heads in one product."""
-        _, h = self.chunk_encoder(chunk)
-        x = torch.cat([embedding, h[-1]], dim=-1)
+        """[B, 2]: (Q1, Q2) from `embed`'s output and chunks [B, C, D], both heads in one product;
+        the chunk encoder's weights run through `gru_final_hidden` (its backward by hand)."""
+        enc = self.chunk_encoder
+        h = gru_final_hidden(chunk, enc.weight_ih_l0, enc.weight_hh_l0, enc.bias_ih_l0, enc.bias_hh_l0)
+        x = torch.cat([embedding, h], dim=-1)
         (l1, _, o1), (l2, _, o2) = self.q_heads
         hidden = F.silu(F.linear(x, torch.cat([l1.weight, l2.weight]), torch.cat([l1.bias, l2.bias])))
         # the two output rows act on their own head's half: a [2, 2 hidden] block-diagonal map
