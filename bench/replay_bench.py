@@ -10,8 +10,9 @@ per-record msgpack layout (loaded from a git commit and measured in the same run
              current tree and the baseline commit's tree (`git archive`), alternating
   awac       critic updates/s of the learner loop `update(sampler.sample(256))` with the old and the
              new sampler in alternating rounds; the update alone on cached minibatches, against the
-             update of --update-baseline's structrl/learners/awac.py in alternating rounds (wall-clock
-             and CPU-time ratios); critic + actor
+             update of --update-baseline's structrl/learners/awac.py with that commit's critic
+             (structrl/algos/awac.py) in alternating rounds (wall-clock and CPU-time ratios);
+             critic + actor
   images     two cameras (obs_images/<camera> and next_obs_images/<camera>: four images per
              transition) at 64x64 and 224x224, PNG and JPEG quality 90: bytes per transition in Redis,
              encode and decode time per image, ingest/s, sample 256 p50 / p99 with 1 and 2 decode
@@ -178,13 +179,26 @@ def http_section(trees: dict, redis_url: str, ckpt: str, args, rng) -> dict:
 
 
 def _baseline_learner(tree: Path):
-    """The baseline's structrl/learners/awac.py as a module beside the current package: its update
-    (features per observation, `ChunkCritic.q` and `.v` term by term) on the current critic module."""
-    spec = importlib.util.spec_from_file_location("awac_learner_baseline", tree / "structrl/learners/awac.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+    """The baseline's structrl/learners/awac.py as a module beside the current package, importing
+    the baseline's structrl/algos/awac.py (its critic and losses) in place of the current one; the
+    rest (agent, checkpoint, train state) is the current package's."""
+    modules = {}
+    for name, path in (("awac_algos_baseline", "structrl/algos/awac.py"),
+                       ("awac_learner_baseline", "structrl/learners/awac.py")):  # fmt: skip
+        spec = importlib.util.spec_from_file_location(name, tree / path)
+        modules[name] = importlib.util.module_from_spec(spec)
+        sys.modules[name] = modules[name]  # its dataclasses look their module up
+    current = sys.modules.get("structrl.algos.awac")
+    sys.modules["structrl.algos.awac"] = modules["awac_algos_baseline"]
+    try:
+        for module in modules.values():
+            module.__spec__.loader.exec_module(module)
+    finally:
+        if current is None:
+            del sys.modules["structrl.algos.awac"]
+        else:
+            sys.modules["structrl.algos.awac"] = current
+    return modules["awac_learner_baseline"]
 
 
 def awac_section(impls: dict, client, ckpt: str, args, rng, tree: Path) -> dict:
