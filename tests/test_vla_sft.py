@@ -170,11 +170,13 @@ def test_vla_sft_resumes_to_the_same_weights(tmp_path):
 
 
 def test_sft_pi0_tiny_then_eval_on_rendered_cameras(rgb_demos, tmp_path):
+    """The two commands as `structrl` runs them (`services.cli.main`), in this process: its
+    renderer is already up from recording the demos, which a fresh process pays for again."""
+    from services.cli import main
+
     out = tmp_path / "sft"
-    r = _structrl("sft", "--policy", "pi0-tiny", "--demos", str(rgb_demos), "--image-size", str(SIZE),
-                  "--steps", "3", "--batch-size", "8", "--warmup-steps", "1", "--checkpoint-every", "3",
-                  "--out-dir", str(out))  # fmt: skip
-    assert r.returncode == 0, r.stderr
+    main(["sft", "--policy", "pi0-tiny", "--demos", str(rgb_demos), "--image-size", str(SIZE), "--steps", "3",
+          "--batch-size", "8", "--warmup-steps", "1", "--checkpoint-every", "3", "--out-dir", str(out)])  # fmt: skip
     ckpt = load_checkpoint(out / "checkpoints" / "latest")
     assert ckpt.family == "pi0" and ckpt.model_config.cameras == ("base", "hand")
     assert ckpt.model_config.vision.image_size == SIZE and ckpt.policy.obs_mode == "rgb"
@@ -183,9 +185,8 @@ def test_sft_pi0_tiny_then_eval_on_rendered_cameras(rgb_demos, tmp_path):
     frames = torch.from_numpy(load_demos(rgb_demos).trajectories[0].images["base"][:2])
     assert preprocess_images(frames, model.image_size).shape == (2, 3, SIZE, SIZE)
     report_path = tmp_path / "eval.json"
-    r = _structrl("eval", "--checkpoint", str(out / "checkpoints" / "latest"), "--episodes", "1",
-                  "--max-episode-steps", "10", "--out", str(report_path))  # fmt: skip
-    assert r.returncode == 0, r.stderr
+    main(["eval", "--checkpoint", str(out / "checkpoints" / "latest"), "--episodes", "1", "--max-episode-steps", "10",
+          "--out", str(report_path)])  # fmt: skip
     report = json.loads(report_path.read_text())
     assert report["task"] == "PushCube-v1" and report["num_episodes"] == 1 and report["env_steps"] == 10
 
