@@ -174,7 +174,7 @@ class SFTData:
 
 def load_sft_data(cfg: SFTConfig) -> SFTData:
     """Every --demos directory, grouped by task and checked against the policy: one control mode;
-    for a VLA, camera frames of the same cameras everywhere (`check_vla_inputs` the image size)."""
+    for a VLA, frames of the same cameras at one size everywhere (`model_config` checks that size)."""
     by_task: dict[str, TaskDemos] = {}
     modes: dict[str, str] = {}
     for path in cfg.demos:
