@@ -31,6 +31,6 @@ scrape_configs:
       credentials_file: /run/secrets/ray_auth_token
     metric_relabel_configs:
       - source_labels: [__name__]
-        regex: "ray_(structrl_.+)_1(_total|_bucket|_sum|_count)?"
+        regex: "ray_(structrl_.+?)(?:_1)?(_total|_bucket|_sum|_count)?"
         target_label: __name__
         replacement: "${1}${2}"

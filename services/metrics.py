@@ -18,12 +18,14 @@ from pathlib import Path
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
-# Prometheus metric_relabel_configs for a scrape of Ray's metrics agents: `ray_structrl_<name>_1`
-# (+ `_total`, `_bucket`, `_sum`, `_count`) becomes `structrl_<name>` with the same suffix.
+# Prometheus metric_relabel_configs for a scrape of Ray's metrics agents: `ray_structrl_<name>`
+# (+ `_total`, `_bucket`, `_sum`, `_count`) becomes `structrl_<name>` with the same suffix. Older
+# OpenTelemetry Prometheus exporters under Ray also append the dimensionless unit, `_1`, before the
+# suffix (`ray_structrl_<name>_1_total`); that form is matched too.
 RAY_METRIC_RELABEL = [
     {
         "source_labels": ["__name__"],
-        "regex": "ray_(structrl_.+)_1(_total|_bucket|_sum|_count)?",
+        "regex": "ray_(structrl_.+?)(?:_1)?(_total|_bucket|_sum|_count)?",
         "target_label": "__name__",
         "replacement": "${1}${2}",
     }

@@ -163,7 +163,9 @@ def test_prometheus_scrapes_the_inference_server_and_reads_rays_discovery_file(t
         while time.monotonic() < deadline:
             assert proc.poll() is None, (tmp_path / "prometheus.log").read_text()
             try:
-                targets = _prometheus_api(url, "targets")["activeTargets"]
+                # Prometheus answers 503 in plain text until its TSDB has started
+                ready = httpx.get(f"{url}/-/ready", timeout=5).status_code == 200
+                targets = _prometheus_api(url, "targets")["activeTargets"] if ready else []
             except httpx.TransportError:  # not listening yet
                 targets = []
             up = {t["labels"]["instance"] for t in targets if t["health"] == "up"}
@@ -223,3 +225,26 @@ def test_grafana_dashboards_use_the_provisioned_datasource_and_only_exported_met
                 for name in re.findall(r"structrl_[a-z0-9_]+", target["expr"]):
                     assert name in exported, f"{path.name} / {panel['title']}: {name} is not exported by any service"
     assert len(uids) == len(dashboards)
+
+
+def test_the_ray_relabel_restores_our_names_from_both_exporter_spellings():
+    """Ray's OpenTelemetry exporter writes `ray_structrl_x` (with the dimensionless unit, `_1`, in
+    older exporters); Prometheus anchors the regex at both ends, as re.fullmatch does."""
+    import re
+
+    from services.metrics import RAY_METRIC_RELABEL
+
+    (rule,) = RAY_METRIC_RELABEL
+    expected = {
+        "ray_structrl_learner_updates_total": "structrl_learner_updates_total",
+        "ray_structrl_learner_updates_1_total": "structrl_learner_updates_total",
+        "ray_structrl_learner_loss": "structrl_learner_loss",
+        "ray_structrl_learner_loss_1": "structrl_learner_loss",
+        "ray_structrl_rollout_segment_seconds_bucket": "structrl_rollout_segment_seconds_bucket",
+        "ray_structrl_rollout_segment_seconds_1_count": "structrl_rollout_segment_seconds_count",
+    }
+    replacement = rule["replacement"].replace("${1}", r"\1").replace("${2}", r"\2")
+    for name, want in expected.items():
+        match = re.fullmatch(rule["regex"], name)
+        assert match and match.expand(replacement) == want, name
+    assert re.fullmatch(rule["regex"], "ray_node_cpu_count") is None

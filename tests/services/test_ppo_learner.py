@@ -127,7 +127,10 @@ def test_a_train_state_saved_by_an_unfused_adam_resumes_into_the_fused_one(sft_c
     new.update(segments)
     # the same Adam step from the same moments, up to the two implementations' float rounding
     for (name, pa), pb, p0 in zip(old.agent.named_parameters(), new.agent.parameters(), start, strict=True):
-        torch.testing.assert_close(pb.detach() - p0, pa.detach() - p0, rtol=1e-3, atol=1e-9, msg=name)
+        # (a step is known to the resolution of the weight it moves: float32 spacing at |p0|, x2)
+        step_a, step_b = pa.detach() - p0, pb.detach() - p0
+        ulp = torch.finfo(p0.dtype).eps * p0.abs()
+        assert ((step_a - step_b).abs() <= 1e-3 * step_a.abs() + 2 * ulp + 1e-12).all(), name
 
 
 def test_an_update_reports_what_the_exploration_did_to_the_executed_chunks(sft_checkpoint, segments):

@@ -102,6 +102,10 @@ def test_rollout_and_learner_series_reach_prometheus_through_rays_metrics_agent(
             assert prom.poll() is None, (tmp_path / "prometheus.log").read_text()
             assert trainer.poll() is None, (tmp_path / "trainer.log").read_text()[-4000:]
             try:
+                # Prometheus answers 503 in plain text until its TSDB has started
+                if httpx.get(f"{url}/-/ready", timeout=5).status_code != 200:
+                    time.sleep(0.5)
+                    continue
                 updates = _api(url, "query", query='structrl_learner_updates_total{job="ray"}')["result"]
                 steps = _api(url, "query", query='structrl_rollout_env_steps_total{job="ray"}')["result"]
                 names = _api(url, "label/__name__/values")
@@ -118,7 +122,9 @@ def test_rollout_and_learner_series_reach_prometheus_through_rays_metrics_agent(
                 break
             time.sleep(0.5)
         else:
-            raise AssertionError(f"series after 120 s: {seen}\n{(tmp_path / 'prometheus.log').read_text()[-3000:]}")
+            targets = [(t["scrapeUrl"], t["health"], t["lastError"]) for t in _api(url, "targets")["activeTargets"]]
+            ours = [n for n in names if "structrl" in n]
+            raise AssertionError(f"series after 120 s: {seen}; targets {targets}; names {ours}")
         assert set(seen["workers"]) <= {"worker-0", "worker-1"} and all(v > 0 for v in seen["workers"].values())
         # the names the Grafana PPO dashboard reads, Ray's prefix and unit suffix undone
         for name in ("structrl_learner_policy_version", "structrl_rollout_queue_depth",
