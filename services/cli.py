@@ -264,6 +264,9 @@ class PlotConfig:
     report: str | None = None  # a sweep's report.json: a heat map of held-out success over --x and --y
     x: str = "sigma"
     y: str = "ppo.actor_lr"
+    # the curves' series: a key of the runs' evals.jsonl, or of their history.jsonl (per update:
+    # sigma_pos, noise_lag1_pos, jerk_executed, approx_kl, ...)
+    metric: str = "success_at_end"
 
     def __post_init__(self) -> None:
         if bool(self.runs) == bool(self.report):
@@ -280,10 +283,10 @@ def run_plot(cfg: Flags[PlotConfig]) -> dict:
             print(f"{k:50s} held-out success {v:.2f}")
         print(f"plot: {cfg.out}")
         return cells
-    summary = plot_runs([Path(r) for r in cfg.runs], Path(cfg.out), title=cfg.title)
+    summary = plot_runs([Path(r) for r in cfg.runs], Path(cfg.out), title=cfg.title, metric=cfg.metric)
     for m, s in summary.items():
-        print(f"{m:40s} seeds {s['seeds']}  final success mean {s['final_mean']:.2f} "
-              f"[{s['final_min']:.2f}, {s['final_max']:.2f}]")  # fmt: skip
+        print(f"{m:40s} seeds {s['seeds']}  final {cfg.metric} mean {s['final_mean']:.4g} "
+              f"[{s['final_min']:.4g}, {s['final_max']:.4g}]")  # fmt: skip
     print(f"plot: {cfg.out}")
     return summary
 

@@ -4,7 +4,9 @@ a sweep's heat map (held-out success over two settings, one panel per method).
 Runs are grouped by arm: the run directory's name without its `-s<seed>` suffix (a sweep's run
 ids are `<label>-s<seed>`), so the seeds of one setting form one curve. Each curve is the mean
 over its seeds of success at end on the run's fixed evaluation seeds (evals.jsonl), with the
-min-max spread over seeds shaded and the number of seeds in the legend.
+min-max spread over seeds shaded and the number of seeds in the legend. Another series can be
+drawn the same way: any key of evals.jsonl, or of history.jsonl (one row per PPO update, e.g.
+`sigma_pos`, `noise_lag1_pos`, `jerk_executed`, `approx_kl`), against env steps.
 """
 
 from __future__ import annotations
@@ -22,13 +24,27 @@ def arm_of(run_dir: Path) -> str:
     return re.sub(r"-s\d+$", "", run_dir.name.rstrip("/")) or run_dir.name
 
 
-def load_run(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(env steps, success at end) of a run's evaluations, one per weight version, by env steps."""
-    rows = [json.loads(line) for line in (run_dir / "evals.jsonl").read_text().splitlines() if line.strip()]
-    if not rows:
-        raise ValueError(f"{run_dir} has no evaluations yet")
-    rows = sorted({r["version"]: r for r in rows}.values(), key=lambda r: r["env_steps"])
-    return np.array([r["env_steps"] for r in rows]), np.array([r["success_at_end"] for r in rows])
+SUCCESS = "success_at_end"
+
+
+def _rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def load_run(run_dir: Path, metric: str = SUCCESS) -> tuple[np.ndarray, np.ndarray]:
+    """(env steps, `metric`) of a run by env steps: from its evaluations (one per weight version)
+    when they carry `metric`, otherwise from its update history (one per PPO update)."""
+    evals = _rows(run_dir / "evals.jsonl")
+    if metric in (evals[0] if evals else {SUCCESS: None}):
+        if not evals:
+            raise ValueError(f"{run_dir} has no evaluations yet")
+        rows = sorted({r["version"]: r for r in evals}.values(), key=lambda r: r["env_steps"])
+    else:
+        rows = [r for r in _rows(run_dir / "history.jsonl") if r.get(metric) is not None]
+        if not rows:
+            raise ValueError(f"{run_dir}: no {metric!r} in evals.jsonl or history.jsonl")
+        rows.sort(key=lambda r: r["env_steps"])
+    return np.array([r["env_steps"] for r in rows]), np.array([float(r[metric]) for r in rows])
 
 
 def _pyplot():
@@ -40,11 +56,11 @@ def _pyplot():
     return plt
 
 
-def plot_runs(run_dirs: list[Path], out: Path, *, title: str = "") -> dict:
+def plot_runs(run_dirs: list[Path], out: Path, *, title: str = "", metric: str = SUCCESS) -> dict:
     plt = _pyplot()
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = defaultdict(list)
     for d in run_dirs:
-        groups[arm_of(Path(d))].append(load_run(Path(d)))
+        groups[arm_of(Path(d))].append(load_run(Path(d), metric))
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     summary = {}
     for arm, curves in sorted(groups.items()):
@@ -60,7 +76,11 @@ def plot_runs(run_dirs: list[Path], out: Path, *, title: str = "") -> dict:
             ax.fill_between(grid, ys.min(0), ys.max(0), alpha=0.18, color=line.get_color(), linewidth=0)
         summary[arm] = {"seeds": len(curves), "final_mean": float(mean[-1]), "final_min": float(ys[:, -1].min()),
                         "final_max": float(ys[:, -1].max())}  # fmt: skip
-    ax.set(xlabel="env steps", ylabel="success at end (training-time eval seeds)", ylim=(-0.02, 1.02), title=title)
+    if metric == SUCCESS:
+        ax.set(ylabel="success at end (training-time eval seeds)", ylim=(-0.02, 1.02))
+    else:
+        ax.set(ylabel=metric)
+    ax.set(xlabel="env steps", title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, title="mean over seeds; band: min-max", title_fontsize=8)
     fig.tight_layout()

@@ -47,3 +47,19 @@ def test_a_heat_map_places_each_arms_held_out_success(tmp_path):
     assert (tmp_path / "h.png").stat().st_size > 5000
     with pytest.raises(ValueError, match="has a held-out evaluation"):
         plot_heatmap(report, tmp_path / "h2.png", x="sigma", y="ppo.epochs")
+
+
+def test_curves_of_an_update_statistic_come_from_the_runs_history(tmp_path):
+    """`--metric` not in evals.jsonl: the per-update series of history.jsonl against env steps."""
+    runs = []
+    for seed, scale in ((0, 0.05), (1, 0.07)):
+        d = _run(tmp_path, f"structrl-s{seed}", [(0, 0, 0.3)])
+        rows = [{"env_steps": 100 * i, "sigma_pos": scale + 0.01 * i, "approx_kl": None} for i in (2, 1, 3)]
+        (d / "history.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        runs.append(d)
+    summary = plot_runs(runs, tmp_path / "sigma.png", metric="sigma_pos")
+    # at 300 env steps: (0.05 + 0.03 + 0.07 + 0.03) / 2
+    assert summary["structrl"]["final_mean"] == pytest.approx(0.09)
+    assert (summary["structrl"]["final_min"], summary["structrl"]["final_max"]) == pytest.approx((0.08, 0.10))
+    with pytest.raises(ValueError, match="approx_kl"):
+        plot_runs(runs, tmp_path / "kl.png", metric="approx_kl")
