@@ -1,0 +1,12 @@
+# The paper's ablation c: train-inference consistency of last-step replay, for structrl at its tuned
+# setting (sigma 0.05, actor lr 5e-6), 3 seeds, 100k env steps each.
+#   structrl sweep --spec experiments/pushcube-consistency.yaml
+name: pushcube-consistency
+checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
+train: {total_env_steps: 100000, eval_every: 4, eval_episodes: 20, tensorboard: false, sigma: 0.05,
+        ppo.actor_lr: 5.0e-6}
+heldout: {episodes: 50, seed: 300000}
+seeds: [0, 1, 2]
+grid:
+  method: [structrl]
+  consistency: [last_last, 2ndlast_2ndlast, 2ndlast_last, random_last]

@@ -1,0 +1,13 @@
+# The paper's ablation d: the number of Euler steps T of the decoder during RL (the SFT checkpoint
+# was trained with T = 4), for structrl at its tuned setting (sigma 0.05, actor lr 5e-6), 3 seeds,
+# 100k env steps each.
+#   structrl sweep --spec experiments/pushcube-denoise-steps.yaml
+name: pushcube-denoise-steps
+checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
+train: {total_env_steps: 100000, eval_every: 4, eval_episodes: 20, tensorboard: false, sigma: 0.05,
+        ppo.actor_lr: 5.0e-6}
+heldout: {episodes: 50, seed: 300000}
+seeds: [0, 1, 2]
+grid:
+  method: [structrl]
+  denoise_steps: [2, 3, 4, 5]
