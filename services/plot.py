@@ -100,7 +100,8 @@ def plot_heatmap(report: dict, out: Path, *, x: str, y: str, title: str = "") ->
     methods = sorted({a["method"] for a in arms})
     xs = sorted({a["flags"][x] for a in arms})
     ys = sorted({a["flags"][y] for a in arms})
-    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods) + 1.2, 3.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods) + 1.4, 3.8), squeeze=False,
+                             layout="constrained")  # fmt: skip
     cells = {}
     for ax, m in zip(axes[0], methods, strict=True):
         grid = np.full((len(ys), len(xs)), np.nan)
@@ -116,7 +117,8 @@ def plot_heatmap(report: dict, out: Path, *, x: str, y: str, title: str = "") ->
         ax.set_xticks(range(len(xs)), [f"{v:g}" for v in xs])
         ax.set_yticks(range(len(ys)), [f"{v:g}" for v in ys])
         n = {a["seeds"] for a in arms if a["method"] == m}
-        ax.set(xlabel=x, ylabel=y, title=f"{m} (seeds per cell: {', '.join(map(str, sorted(n)))})")
+        seeds = ", ".join(map(str, sorted(n)))
+        ax.set(xlabel=x, ylabel=y if ax is axes[0][0] else "", title=f"{m} (seeds per cell: {seeds})")
     fig.colorbar(im, ax=axes[0].tolist(), label="held-out success at end")
     if title:
         fig.suptitle(title)
