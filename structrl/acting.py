@@ -59,12 +59,7 @@ def model_input(
 
     `state_dim` is the model's (`FlowModel.state_dim`): a wider one (a model trained on several
     tasks, at its widest task's width) gets the normalised state zero-padded, as SFT padded it."""
-    state = obs["state"]
-    if state.shape[-1] != stats.obs_dim:
-        raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {stats.obs_dim}")
-    normalised = stats.normalize_obs(state)
-    if state_dim is not None and state_dim > stats.obs_dim:
-        normalised = pad_state(normalised, state_dim)
+    normalised = model_state(stats, obs["state"], state_dim=state_dim)
     rgb, images = obs.get("rgb"), obs.get("images")
     if images is not None:
         images = {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in images.items()}
@@ -74,6 +69,17 @@ def model_input(
         images=images,
         prompt=_prompt(obs.get("prompt")),
     )
+
+
+def model_state(stats: NormStats, state: np.ndarray, *, state_dim: int | None = None) -> np.ndarray:
+    """The state [..., S] as the model reads it: normalised, and zero-padded to a wider model's
+    `state_dim` (see `model_input`). What rollout segments store as `obs`."""
+    if state.shape[-1] != stats.obs_dim:
+        raise ValueError(f"obs.state has {state.shape[-1]} dims, the policy expects {stats.obs_dim}")
+    normalised = stats.normalize_obs(state)
+    if state_dim is not None and state_dim > stats.obs_dim:
+        normalised = pad_state(normalised, state_dim)
+    return normalised
 
 
 def _prompt(prompt) -> str | list[str] | None:

@@ -68,6 +68,16 @@ class Observation:
             raise ValueError("an observation needs a state, an rgb or an images tensor")
         return x.shape[0]
 
+    def rows(self, index: slice) -> Observation:
+        """The observations of rows `index` of the batch (a prompt for the whole batch stays one)."""
+        prompt = self.prompt if self.prompt is None or isinstance(self.prompt, str) else list(self.prompt)[index]
+        return Observation(
+            state=None if self.state is None else self.state[index],
+            rgb=None if self.rgb is None else self.rgb[index],
+            images=None if self.images is None else {k: v[index] for k, v in self.images.items()},
+            prompt=prompt,
+        )
+
     def to(self, device: torch.device | str) -> Observation:
         return Observation(
             state=None if self.state is None else self.state.to(device),
