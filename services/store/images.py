@@ -91,6 +91,22 @@ class ImageCodec:
         return image
 
 
+def encode_frames(codec: ImageCodec, frames: np.ndarray) -> bytes:
+    """A stack of uint8 frames [K, H, W, 3] (K >= 1) as one image file of K*H rows: the rollout
+    queue's form of a segment's frames (one file per camera, so the codec's fixed cost is paid
+    once per segment). Lossless codecs only give back exactly these frames."""
+    k, h, w, _ = frames.shape
+    return codec.encode(np.ascontiguousarray(frames).reshape(k * h, w, 3))
+
+
+def decode_frames(codec: ImageCodec, data: bytes | memoryview, shape: tuple[int, ...], name: str) -> np.ndarray:
+    """The frames [K, H, W, 3] of `encode_frames`; SerializationError naming `name` on a mismatch."""
+    if len(shape) != 4 or shape[-1] != 3 or min(shape) < 1:
+        raise SerializationError(f"field {name!r}: frames of shape {list(shape)} are not [K>=1, H, W, 3]")
+    k, h, w, _ = shape
+    return codec.decode(data, (k * h, w, 3), name).reshape(shape)
+
+
 class ImageCoder:
     """Encodes and decodes the image fields of a schema, on `threads` threads (OpenCV releases the
     GIL while it works, so a sampler decoding a minibatch on two threads takes about half as long).

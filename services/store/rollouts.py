@@ -9,6 +9,13 @@ so batches are consumed in arrival order and each is delivered once. A batch col
 policy older than `current_version - max_staleness` is dropped on pop and counted, so on-policy
 losses never see data from a policy too far from the one being updated.
 
+Frames (uint8 arrays [K, H, W, 3]: a VLA segment's `images/<camera>` and `final_images/<camera>`)
+travel raw, or with `image_codec` as one lossless image file per array (the replay's
+`ImageCodec`, PNG: `services.store.images.encode_frames`); the meta map's `frames` entry names
+those arrays with their shapes and codec, and the learner's pop gives back the exact frames.
+Only lossless codecs are taken: PPO scores each chunk under the frames the policy acted on, and a
+lossy copy would move the ratio away from 1 before any update.
+
 Delivery is at most once: batches popped by a learner that then crashes are lost, which is
 acceptable for on-policy data (it would be stale after the restart anyway). Redis going away in
 the middle of a pop keeps what was already taken (the counters are then best effort); a push
@@ -26,6 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import redis
 
+from services.store.images import ImageCodec, decode_frames, encode_frames
 from services.store.keys import check_name, run_key
 from services.store.retry import UNREACHABLE
 from services.store.serialize import SerializationError, pack_arrays, unpack_arrays
@@ -34,7 +42,13 @@ from services.store.serialize import SerializationError, pack_arrays, unpack_arr
 VERSION = "version"
 WORKER_ID = "worker_id"
 PUSHED_AT = "pushed_at"
-_RESERVED = (VERSION, WORKER_ID, PUSHED_AT)
+FRAMES = "frames"  # {array name: {"shape": [K, H, W, 3], "codec": ImageCodec.describe()}}
+_RESERVED = (VERSION, WORKER_ID, PUSHED_AT, FRAMES)
+
+
+def is_frames(array: np.ndarray) -> bool:
+    """uint8 RGB frames [K, H, W, 3] with at least one frame: what an image codec stores."""
+    return array.dtype == np.uint8 and array.ndim == 4 and array.shape[-1] == 3 and array.shape[0] > 0
 
 
 @dataclass
@@ -51,11 +65,17 @@ class RolloutBatch:
 class RolloutQueue:
     """Rollout batches of one run, with a staleness bound enforced on pop."""
 
-    def __init__(self, client: redis.Redis, run_id: str, *, max_staleness: int) -> None:
+    def __init__(
+        self, client: redis.Redis, run_id: str, *, max_staleness: int, image_codec: ImageCodec | None = None
+    ) -> None:
         if max_staleness < 0:
             raise ValueError(f"max_staleness must be >= 0, got {max_staleness}")
+        if image_codec is not None and not image_codec.lossless:
+            raise ValueError(f"the rollout queue stores frames losslessly (png), not {image_codec.describe()}: PPO "
+                             "scores each chunk under the frames the policy acted on")  # fmt: skip
         self.run_id = check_name("run_id", run_id)
         self.max_staleness = max_staleness
+        self.image_codec = image_codec  # None: frames travel raw
         self._client = client
         self._queue = run_key(run_id, "rollouts", "queue")
         self._stale = run_key(run_id, "rollouts", "dropped_stale")
@@ -73,7 +93,17 @@ class RolloutQueue:
         if clash:
             raise ValueError(f"meta keys {clash} are reserved by the rollout queue")
         full_meta = {**(meta or {}), VERSION: version, WORKER_ID: worker_id, PUSHED_AT: time.time()}
-        self._client.rpush(self._queue, pack_arrays(batch, full_meta))
+        arrays = dict(batch)
+        if self.image_codec is not None:
+            codec, frames = self.image_codec, {}
+            for name, a in batch.items():
+                a = np.asarray(a)
+                if is_frames(a):
+                    arrays[name] = np.frombuffer(encode_frames(codec, a), np.uint8)
+                    frames[name] = {"shape": list(a.shape), "codec": codec.describe()}
+            if frames:
+                full_meta[FRAMES] = frames
+        self._client.rpush(self._queue, pack_arrays(arrays, full_meta))
 
     def pop(self, *, current_version: int, max_items: int, timeout: float) -> list[RolloutBatch]:
         """Up to `max_items` fresh batches, oldest first, waiting up to `timeout` s for the first.
@@ -122,6 +152,7 @@ class RolloutQueue:
                 version, worker_id = meta.pop(VERSION), meta.pop(WORKER_ID)
                 if not isinstance(version, int) or not isinstance(worker_id, str):
                     raise SerializationError(f"bad version {version!r} or worker_id {worker_id!r}")
+                _decode_frames(arrays, meta.pop(FRAMES, {}))
             except (SerializationError, KeyError):
                 # One bad producer must not stop the learner: count it where monitoring can see it.
                 n_malformed += 1
@@ -147,3 +178,24 @@ class RolloutQueue:
     def clear(self) -> None:
         """Drop all waiting batches (e.g. when a learner restarts from a checkpoint)."""
         self._client.delete(self._queue)
+
+
+def _decode_frames(arrays: dict[str, np.ndarray], frames: object) -> None:
+    """Replace each array the meta's `frames` entry names by its decoded frames (in place);
+    SerializationError naming the field on anything that is not such an entry."""
+    if not isinstance(frames, dict):
+        raise SerializationError(f"meta {FRAMES!r} must be a map, got {type(frames).__name__}")
+    for name, entry in frames.items():
+        if name not in arrays:
+            raise SerializationError(f"meta {FRAMES!r} names field {name!r}, which the batch lacks")
+        shape, codec = (entry.get("shape"), entry.get("codec")) if isinstance(entry, dict) else (None, None)
+        if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) for d in shape):
+            raise SerializationError(f"field {name!r}: meta {FRAMES!r} shape must be a list of ints, got {shape!r}")
+        try:
+            image_codec = ImageCodec.parse(codec)
+        except (TypeError, ValueError, IndexError):
+            raise SerializationError(f"field {name!r}: {codec!r} is not an image codec") from None
+        stored = arrays[name]
+        if stored.dtype != np.uint8 or stored.ndim != 1:
+            raise SerializationError(f"field {name!r}: an encoded image must be uint8 bytes [L]")
+        arrays[name] = decode_frames(image_codec, stored.tobytes(), tuple(shape), name)
