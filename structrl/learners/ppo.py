@@ -7,6 +7,12 @@ log-prob), the value head and the noise parameters, each with its own learning r
 gradient clip. `train_state()` / `load_train_state()` carry the optimiser, the minibatch
 generator and the return moments through a checkpoint, so a restored learner takes the same
 next step to the bit.
+
+Every forward encodes the segments' own observations: the state, and for a VLA the frames by
+camera and the prompt (`SegmentBatch.observation`), so the log-prob replay and the value head
+read the prefix the policy acted on. The optimiser holds the trainable parameters only: with a
+VLA's frozen VLM (its default) the gradients reach the action expert and the projections around
+it, and the prefix is computed without a graph.
 """
 
 from __future__ import annotations
@@ -52,13 +58,16 @@ class PPOConfig:
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
     use_regularizer: bool = True
+    # rows per no-grad value forward (GAE's values): a VLA's prefix cache per row is large, so
+    # lower it for a big model; it changes no result beyond float rounding
+    value_batch: int = 1024
 
     def __post_init__(self) -> None:
         for name in ("actor_lr", "value_lr", "noise_lr"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"PPOConfig.{name} must be >= 0")
-        if self.epochs < 1 or self.minibatch < 1:
-            raise ValueError("PPOConfig.epochs and minibatch must be >= 1")
+        if self.epochs < 1 or self.minibatch < 1 or self.value_batch < 1:
+            raise ValueError("PPOConfig.epochs, minibatch and value_batch must be >= 1")
 
 
 class PPOLearner:
@@ -67,9 +76,10 @@ class PPOLearner:
         self.config = config
         self.device = torch.device(device)
         self.loss_config = PPOLossConfig(clip=config.clip, value_clip=config.value_clip, value_coef=config.value_coef)
+        trainable = [p for p in agent.model.parameters() if p.requires_grad]  # a VLA's frozen VLM: none of it
         self.optimizer = torch.optim.Adam(
             [
-                {"params": list(agent.model.parameters()), "lr": config.actor_lr, "name": "actor"},
+                {"params": trainable, "lr": config.actor_lr, "name": "actor"},
                 {"params": list(agent.value.parameters()), "lr": config.value_lr, "name": "value"},
                 {"params": list(agent.scheme.parameters()), "lr": config.noise_lr, "name": "noise"},
             ],
@@ -86,12 +96,19 @@ class PPOLearner:
             return 0.0, 1.0
         return self.returns.mean, self.returns.std
 
-    def _values(self, obs: torch.Tensor) -> torch.Tensor:
-        """V(o) in return units."""
+    def _values(self, obs: Observation | torch.Tensor) -> torch.Tensor:
+        """V(o) [B] in return units, on the learner's device, in forwards of `value_batch` rows
+        (a tensor is a batch of states)."""
+        obs = Observation(state=obs) if isinstance(obs, torch.Tensor) else obs
         shift, scale = self._scale()
+        rows, step = obs.batch_size, self.config.value_batch
+        parts = []
         with torch.no_grad():
-            ctx = self.agent.model.encode(Observation(state=obs.to(self.device)))
-            return self.agent.value(self.agent.model.pooled(ctx)) * scale + shift
+            for start in range(0, rows, step):
+                ctx = self.agent.model.encode(obs.rows(slice(start, start + step)).to(self.device))
+                parts.append(self.agent.value(self.agent.model.pooled(ctx)))
+        values = torch.cat(parts) if parts else torch.zeros(0, device=self.device)
+        return values * scale + shift
 
     def _clip_gradients(self) -> dict[str, torch.Tensor]:
         """Clip each parameter group's gradient on its own: one global norm lets the critic's
@@ -105,11 +122,15 @@ class PPOLearner:
         """One PPO update on N segments of T chunks each; returns averaged diagnostics."""
         cfg = self.config
         batch = SegmentBatch.stack(segments, device=self.device)
-        obs = batch.obs  # [N, T+1, S]
-        n, t1, _ = obs.shape
+        n, t1, _ = batch.obs.shape  # [N, T+1, S]
         t_len = t1 - 1
-        values = self._values(obs.flatten(0, 1)).view(n, t1).cpu()
-        final_values = self._values(batch.final_obs.flatten(0, 1)).view(n, t_len).cpu()
+        every = torch.arange(n * t1)
+        values = self._values(batch.observation(every // t1, every % t1)).view(n, t1).cpu()
+        # only a truncated episode bootstraps from its final observation (gae)
+        truncated = batch.truncated.flatten().nonzero().flatten()
+        final_values = torch.zeros(n * t_len)
+        final_values[truncated] = self._values(batch.final_observation(truncated)).cpu()
+        final_values = final_values.view(n, t_len)
         rewards = batch.reward
         adv, ret = gae(
             rewards, values, batch.done, gamma=cfg.gamma, lam=cfg.lam, truncated=batch.truncated,
@@ -119,7 +140,6 @@ class PPOLearner:
             self.returns.update(ret)
         shift, scale = self._scale()  # the critic's targets and old values in its own units
         sampled = batch.sampled
-        flat_obs = obs[:, :-1].flatten(0, 1).to(self.device)
         flat_adv = adv.flatten().to(self.device)
         flat_ret = ((ret.flatten() - shift) / scale).to(self.device)
         old_values = ((values[:, :-1].flatten() - shift) / scale).to(self.device)
@@ -131,8 +151,9 @@ class PPOLearner:
         for _ in range(cfg.epochs):
             perm = torch.randperm(total, generator=self.generator)
             for start in range(0, total, cfg.minibatch):
-                idx = perm[start : start + cfg.minibatch].to(self.device)
-                ctx = self.agent.model.encode(Observation(state=flat_obs[idx]))
+                rows = perm[start : start + cfg.minibatch]  # chunk n*T + t: segment n, chunk start t
+                idx = rows.to(self.device)
+                ctx = self.agent.model.encode(batch.observation(rows // t_len, rows % t_len).to(self.device))
                 ev = self.agent.scheme.evaluate(self.agent.model, ctx, sampled.index(idx))
                 v = self.agent.value(self.agent.model.pooled(ctx))
                 out = ppo_loss(ev.log_prob, sampled.log_prob[idx], flat_adv[idx], v, old_values[idx], flat_ret[idx],
