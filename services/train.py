@@ -9,6 +9,12 @@ each Ray node's metrics agent exports on its metrics-export port (a local Ray's 
 <run_dir>/ray_metrics.json (services.metrics.write_ray_discovery). The actors also serve their
 own registries, their addresses (from Redis) in <run_dir>/prometheus_targets.json.
 
+A pi0 / pi0.5 checkpoint trains the same way: every actor builds its env from the policy
+(`Agent.observe_in`: its cameras at its image size, the task's prompt), the segments carry the
+frames by camera and the prompt, and the learner encodes them (`structrl.learners.ppo`). A
+multi-task checkpoint trains one of its tasks (`task`, default its first) with that task's
+statistics.
+
 Locally (`ray.init()` on this machine, a redis-server it starts itself) or on a cluster
 (`RAY_ADDRESS`, `REDIS_URL`; `ray job submit -- structrl train ...`).
 
@@ -34,12 +40,12 @@ from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.metrics import write_ray_discovery
 from services.presets import TASKS, method
 from services.process import StopSignals, init_process, keep_signal_handlers, stop_on_signals
-from services.rollout.worker import RolloutWorker, WorkerConfig
+from services.rollout.worker import ROLLOUT_IMAGES, RolloutWorker, WorkerConfig
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
 from services.store.memory import DEFAULT_MAXMEMORY, parse_bytes
 from services.store.retry import UNREACHABLE, RedisRetry, require_redis
-from structrl.checkpoint import load_checkpoint
+from structrl.checkpoint import load_task_checkpoint
 from structrl.envs.maniskill import EnvSpec
 from structrl.learners.ppo import PPOConfig
 
@@ -49,7 +55,8 @@ class TrainConfig:
     """A training run. Methods: structrl, gaussian, flow_sde, flow_noise, flow_sde_structured,
     structrl_rho_low; the task and its horizon come from the SFT checkpoint and the task presets."""
 
-    checkpoint: str  # SFT checkpoint to fine-tune
+    checkpoint: str  # SFT checkpoint to fine-tune (a small decoder on the state, or a pi0 / pi0.5)
+    task: str | None = None  # a multi-task checkpoint's task to train on (default: its first)
     method: str = "structrl"
     sigma: float | None = None  # base noise level; None: the method preset's
     # the paper's ablation (c) for action-space methods: last_last (the default replay), 2ndlast_2ndlast,
@@ -65,6 +72,9 @@ class TrainConfig:
     # segments (of segment_chunks chunks) per PPO update: 24 x 32 chunks = 768 chunk transitions;
     # 8 (256 transitions) left the gradient noise-dominated on PushCube (docs/RESULTS.md)
     segments_per_update: int = 24
+    # how a VLA segment's frames travel through the rollout queue: png (lossless files, about a
+    # third of the bytes of rendered 64 px frames) or raw (no encoding cost)
+    rollout_images: str = "png"
 
     total_env_steps: int = 20_000
     max_iterations: int | None = None
@@ -102,6 +112,8 @@ class TrainConfig:
             raise ValueError("envs_per_worker must be >= 1")
         if self.eval_every < 1 or self.checkpoint_every < 1:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
+        if self.rollout_images not in ROLLOUT_IMAGES:
+            raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {self.rollout_images!r}")
         parse_bytes(self.redis_maxmemory)
 
 
@@ -122,16 +134,18 @@ class Run:
 
 
 class Evaluator:
-    """Evaluates a published policy version on fixed seeds (deterministic chunks)."""
+    """Evaluates a published policy version on fixed seeds (deterministic chunks), in an env that
+    observes what the policy reads (`Agent.observe_in`)."""
 
-    def __init__(self, checkpoint: str, exploration, env: EnvSpec, *, redis_url: str, run_id: str, threads: int = 1):
+    def __init__(self, checkpoint: str, exploration, env: EnvSpec, *, redis_url: str, run_id: str, threads: int = 1,
+                 task: str | None = None):  # fmt: skip
         from structrl.agent import Agent
 
         init_process(torch_threads=threads)  # the Ray actor's process starts here
-        self.agent = Agent.from_checkpoint(checkpoint, exploration).eval()
+        self.agent = Agent.from_checkpoint(load_task_checkpoint(checkpoint, task), exploration).eval()
         self.weights = WeightStore(connect(redis_url), run_id)
         self.redis = RedisRetry("evaluator")
-        self.env = env
+        self.env = self.agent.observe_in(env)
 
     def ping(self) -> dict:
         return {"evaluator": True}
@@ -155,12 +169,11 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, *, log=print) -> None:
         self.cfg = cfg
         self.log = log
-        ckpt = load_checkpoint(cfg.checkpoint)  # fails early on a bad checkpoint
-        if ckpt.policy.obs_mode != "state":
-            cameras = getattr(ckpt.model_config, "cameras", ())
-            reads = f"cameras {list(cameras)} and a prompt" if cameras else "the rgb mode's observation"
-            raise ValueError(f"{cfg.checkpoint}: a {ckpt.family} policy that reads {reads}; PPO's rollout segments "
-                             "carry the state vector only (train a state policy, or evaluate this one)")  # fmt: skip
+        ckpt = load_task_checkpoint(cfg.checkpoint, cfg.task)  # fails early on a bad checkpoint or task
+        if getattr(ckpt.model_config, "use_rgb", False):
+            raise ValueError(f"{cfg.checkpoint}: a {ckpt.family} policy that reads the rgb image; PPO's rollout "
+                             "segments carry the state and a VLA's named cameras (train a state policy or a "
+                             "pi0 / pi0.5, or evaluate this one)")  # fmt: skip
         self.task = ckpt.policy.task
         preset = TASKS[self.task]
         self.env = EnvSpec(
@@ -233,8 +246,8 @@ class Trainer:
         train_env = replace(self.train_env, backend="gpu", num_envs=cfg.envs_per_worker) if sim_gpu else self.train_env
         envs = train_env.num_envs
         learner_cfg = PPOLearnerConfig(
-            checkpoint=cfg.checkpoint, run_dir=str(self.run_dir), exploration=self.exploration, ppo=cfg.ppo,
-            segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
+            checkpoint=cfg.checkpoint, task=cfg.task, run_dir=str(self.run_dir), exploration=self.exploration,
+            ppo=cfg.ppo, segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
             keep_versions=cfg.keep_versions, torch_threads=cfg.torch_threads, seed=cfg.seed,
         )  # fmt: skip
         learner = (
@@ -244,8 +257,9 @@ class Trainer:
         )
         ray.get(learner.state.remote())  # the first version is published before workers start
         worker_cfg = WorkerConfig(
-            checkpoint=cfg.checkpoint, env=train_env, exploration=self.exploration,
-            segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness, torch_threads=cfg.torch_threads,
+            checkpoint=cfg.checkpoint, env=train_env, task=cfg.task, rollout_images=cfg.rollout_images,
+            exploration=self.exploration, segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness,
+            torch_threads=cfg.torch_threads,
         )  # fmt: skip
         # max_concurrency=2: `ping` answers while `run` collects (two threads in the actor)
         worker_gpus = 0.5 / cfg.workers if sim_gpu else 0
@@ -257,7 +271,7 @@ class Trainer:
         ]
         evaluator = ray.remote(Evaluator).options(num_cpus=0.25).remote(
             cfg.checkpoint, self.exploration, self.env, redis_url=redis_url, run_id=self.run_id,
-            threads=cfg.torch_threads,
+            threads=cfg.torch_threads, task=cfg.task,
         )  # fmt: skip
         # constructed (envs made, metrics served, the evaluator's imports done) before any
         # collection starts, so no actor's start-up runs inside the first update's window

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -24,6 +25,10 @@ from structrl.exploration import ExplorationScheme, Sampled, make_scheme
 from structrl.models.base import FlowModel
 from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
 from structrl.models.value import ValueHead
+from structrl.policy import observed_fields
+
+if TYPE_CHECKING:
+    from structrl.envs.maniskill import EnvSpec
 
 MODEL_PREFIX = "model."
 
@@ -119,6 +124,11 @@ class Agent(nn.Module):
         )  # fmt: skip
 
     # -- acting ----------------------------------------------------------------------------
+    def observe_in(self, spec: EnvSpec) -> EnvSpec:
+        """`spec` observing what this policy reads (`structrl.policy.observed_fields`: a VLA's
+        cameras at its image size in the rgb mode); its task, horizon and backend stay."""
+        return replace(spec, **observed_fields(self.model, self.policy))
+
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 

@@ -251,6 +251,13 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     )
 
 
+def load_task_checkpoint(path: str | Path, task: str | None) -> Checkpoint:
+    """`load_checkpoint(path)` as the policy of `task` (`Checkpoint.for_task`: a multi-task SFT
+    checkpoint's task with its statistics); None: the checkpoint's own (first) task."""
+    ckpt = load_checkpoint(path)
+    return ckpt if task is None else ckpt.for_task(task)
+
+
 def _read_tensors(file: Path) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(file))

@@ -18,6 +18,21 @@ from structrl.data.normalize import NormStats
 from structrl.models.base import FlowModel, Observation
 
 
+def observed_fields(model: FlowModel, config: PolicyConfig) -> dict:
+    """The `EnvSpec` fields of what a policy observes: a policy with named cameras (a VLA) observes
+    them rendered at its image size (and the rgb mode's prompt), one trained on the rgb mode's
+    state vector (`PolicyConfig.obs_mode`) observes the rgb mode; {} for a state policy."""
+    cameras = tuple(getattr(model, "cameras", ()))
+    observed: dict = {}
+    if cameras or config.obs_mode == "rgb":
+        observed["obs_mode"] = "rgb"
+    if cameras:
+        observed["cameras"] = cameras
+    if model.image_size is not None:
+        observed["image_size"] = model.image_size
+    return observed
+
+
 @dataclass
 class FlowPolicy:
     model: FlowModel
@@ -33,19 +48,11 @@ class FlowPolicy:
         return cls(model=model, stats=ckpt.stats, config=ckpt.policy, device=torch.device(device))
 
     def env_spec(self, **overrides):
-        """The `EnvSpec` this policy acts in: its task and control mode; a policy with named cameras
-        (a VLA) observes them rendered at its image size, and one trained on the rgb mode's state
-        vector (`PolicyConfig.obs_mode`) observes the rgb mode. `overrides`: other EnvSpec fields."""
+        """The `EnvSpec` this policy acts in: its task and control mode, and what it observes
+        (`observed_fields`). `overrides`: other EnvSpec fields."""
         from structrl.envs.maniskill import EnvSpec
 
-        cameras = tuple(getattr(self.model, "cameras", ()))
-        observed: dict = {}
-        if cameras or self.config.obs_mode == "rgb":
-            observed["obs_mode"] = "rgb"
-        if cameras:
-            observed["cameras"] = cameras
-        if self.model.image_size is not None:
-            observed["image_size"] = self.model.image_size
+        observed = observed_fields(self.model, self.config)
         return EnvSpec(task=self.config.task, control_mode=self.config.control_mode, **{**observed, **overrides})
 
     def observation(self, obs: dict) -> Observation:

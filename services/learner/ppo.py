@@ -22,6 +22,7 @@ from services.metrics import LearnerMetrics
 from services.process import init_process
 from services.store import RolloutQueue, connect
 from structrl.agent import Agent, ExplorationSpec
+from structrl.checkpoint import load_task_checkpoint
 from structrl.learners.ppo import PPOConfig, PPOLearner
 from structrl.segment import Segment
 
@@ -30,6 +31,7 @@ from structrl.segment import Segment
 class PPOLearnerConfig:
     checkpoint: str  # the SFT checkpoint to start from
     run_dir: str  # checkpoints go to <run_dir>/checkpoints, where a restart resumes from
+    task: str | None = None  # a multi-task checkpoint's task (default: its first)
     exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     segments_per_update: int = 4
@@ -57,7 +59,8 @@ class PPOLearnerService(ScaffoldedService):
                                         on_retry=self.metrics.redis_retries.inc)  # fmt: skip
         self.redis = self.scaffold.redis
         self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
-        agent = Agent.from_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.exploration)
+        start = load_task_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.task)
+        agent = Agent.from_checkpoint(start, cfg.exploration)
         self.learner = PPOLearner(agent, cfg.ppo, device=self.scaffold.device, seed=cfg.seed)
         extra = self.scaffold.restore(self.learner)
         self.env_steps = int(extra.get("env_steps", 0))

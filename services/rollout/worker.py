@@ -4,8 +4,10 @@
 runs it as a Ray actor (restarted by Ray when it dies). Each worker owns its env (one ManiSkill
 CPU process per worker, or a GPU-vectorised env), pulls weights whenever a newer version is
 published, and pushes each segment (`Segment.to_arrays()`) tagged with the version that
-produced it. While Redis is unreachable it waits (`RedisRetry`) with the segment in hand and
-goes on when Redis is back.
+produced it. The env observes what the policy reads (`Agent.observe_in`): a VLA's cameras at its
+image size in the rgb mode, whose frames and prompt go into each segment (the frames as PNG files
+through the queue unless `rollout_images="raw"`). While Redis is unreachable it waits
+(`RedisRetry`) with the segment in hand and goes on when Redis is back.
 """
 
 from __future__ import annotations
@@ -16,23 +18,32 @@ from dataclasses import dataclass, field
 
 from services.metrics import RolloutMetrics, serve
 from services.process import init_process
-from services.store import RolloutQueue, RunRegistry, WeightStore, connect
+from services.store import ImageCodec, RolloutQueue, RunRegistry, WeightStore, connect
 from services.store.keys import run_key
 from services.store.retry import RedisRetry
 from structrl.agent import Agent, ExplorationSpec
+from structrl.checkpoint import load_task_checkpoint
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 from structrl.rollout import SegmentCollector
+
+ROLLOUT_IMAGES = ("png", "raw")  # how a segment's frames travel through the rollout queue
 
 
 @dataclass(frozen=True)
 class WorkerConfig:
     checkpoint: str  # the SFT checkpoint the run starts from (architecture, normalisation)
-    env: EnvSpec
+    env: EnvSpec  # task, horizon, reward, backend; the observation is the policy's (Agent.observe_in)
+    task: str | None = None  # a multi-task checkpoint's task (default: its first)
+    rollout_images: str = "png"
     exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
     segment_chunks: int = 32
     max_staleness: int = 1
     torch_threads: int = 1
     metrics_port: int | None = 0  # None: no metrics endpoint; 0: a free port
+
+    def __post_init__(self) -> None:
+        if self.rollout_images not in ROLLOUT_IMAGES:
+            raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {self.rollout_images!r}")
 
 
 class RolloutWorker:
@@ -43,18 +54,20 @@ class RolloutWorker:
         self.name = f"worker-{index}"
         self.client = connect(redis_url)
         self.weights = WeightStore(self.client, run_id)
-        self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
+        codec = ImageCodec("png") if cfg.rollout_images == "png" else None
+        self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness, image_codec=codec)
         self.registry = RunRegistry(self.client)
         self.metrics = RolloutMetrics.create(self.name)
         self.redis = RedisRetry(self.name, on_retry=self.metrics.redis_retries.inc)
-        self.agent = Agent.from_checkpoint(cfg.checkpoint, cfg.exploration).eval()
+        self.agent = Agent.from_checkpoint(load_task_checkpoint(cfg.checkpoint, cfg.task), cfg.exploration).eval()
         self.version = -1
         self._latencies: list[float] = []
         self.sync_weights()
         # a restarted worker gets a fresh seed stream: replaying the dead one's episodes would
         # duplicate data, so the restart count enters the seed
         restarts = self.redis(lambda: self.client.incr(run_key(run_id, "worker", index, "starts"))) - 1
-        self.collector = SegmentCollector(self.agent, ChunkedEnv(cfg.env), worker_seed=seed + 1000 * int(restarts))
+        env = ChunkedEnv(self.agent.observe_in(cfg.env))
+        self.collector = SegmentCollector(self.agent, env, worker_seed=seed + 1000 * int(restarts))
         self.metrics_port = None
         if cfg.metrics_port is not None:
             self.metrics_port = serve(self.metrics.registry, port=cfg.metrics_port)

@@ -1,6 +1,6 @@
-"""A multi-task pi0 SFT checkpoint in the services: `structrl serve --task` serves one of its tasks
-with that task's statistics, and `structrl train` refuses it in one line (PPO's segments carry
-the state only)."""
+"""A multi-task pi0.5 SFT checkpoint in the services: `structrl serve --task` and `structrl train
+--task` take one of its tasks with that task's statistics, and refuse a task it was not trained
+on in one line."""
 
 from __future__ import annotations
 
@@ -50,13 +50,17 @@ def test_serve_task_picks_the_task_and_its_statistics(multi_task_checkpoint):
         ServeConfig(run="r", task="PickCube-v1")
 
 
-def test_train_refuses_a_vla_checkpoint_in_one_line(multi_task_checkpoint, tmp_path):
-    r = subprocess.run([str(STRUCTRL), "train", "--checkpoint", str(multi_task_checkpoint), "--out-dir",
-                        str(tmp_path / "runs")], capture_output=True, text=True, timeout=120,
+def test_train_takes_a_task_of_a_multi_task_checkpoint_and_refuses_another_in_one_line(multi_task_checkpoint, tmp_path):
+    from services.train import TrainConfig, Trainer
+
+    trainer = Trainer(TrainConfig(checkpoint=str(multi_task_checkpoint), task="PickCube-v1", out_dir=str(tmp_path)))
+    assert trainer.task == "PickCube-v1" and trainer.run_id == "structrl-PickCube-v1-s0"
+    r = subprocess.run([str(STRUCTRL), "train", "--checkpoint", str(multi_task_checkpoint), "--task", "StackCube-v1",
+                        "--out-dir", str(tmp_path / "runs")], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "COLUMNS": "200"})  # fmt: skip
     assert r.returncode == 2
-    assert r.stderr.splitlines() == [
-        f"structrl train: error: {multi_task_checkpoint}: a pi05 policy that reads cameras ['base'] and a prompt; "
-        "PPO's rollout segments carry the state vector only (train a state policy, or evaluate this one)"
-    ], r.stderr
+    [line] = r.stderr.splitlines()
+    assert line.startswith("structrl train: error: checkpoint ") and line.endswith(
+        "was trained on PushCube-v1, PickCube-v1, not StackCube-v1"
+    ), r.stderr
     assert not (tmp_path / "runs").exists()
