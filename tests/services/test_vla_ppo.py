@@ -202,10 +202,14 @@ def test_a_ppo_update_on_vla_segments_trains_the_action_expert_and_not_the_froze
         assert name in moved, name
 
 
+@pytest.mark.slow
 def test_sft_then_train_then_eval_a_pi0_tiny_end_to_end(tmp_path):
     """`structrl sft --policy pi0-tiny` on two synthetic RGB demos, `structrl train` two iterations
     (one rollout worker rendering both cameras, local Ray, a local redis-server), then `structrl
-    eval` of the run's final checkpoint, as `structrl` runs them (`services.cli.main`)."""
+    eval` of the run's final checkpoint, as `structrl` runs them (`services.cli.main`).
+
+    Slow (about 2 minutes on the shared 2-core machine): most of it is four rendered envs created
+    in fresh processes (the worker's, the evaluator's two evaluations, `structrl eval`'s)."""
     from services.cli import main
 
     demos = synthetic_image_demos(tmp_path / "demos", task=TASK, cameras=CAMERAS, image_size=SIZE, num=2)
