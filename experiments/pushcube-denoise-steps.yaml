@@ -3,7 +3,7 @@
 # 100k env steps each.
 #   structrl sweep --spec experiments/pushcube-denoise-steps.yaml
 name: pushcube-denoise-steps
-checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
+checkpoint: docs/data/checkpoints/sft10-PushCube-v1-seed0  # committed (its README.md)
 train: {total_env_steps: 100000, eval_every: 4, eval_episodes: 20, tensorboard: false, sigma: 0.05,
         ppo.actor_lr: 5.0e-6}
 heldout: {episodes: 50, seed: 300000}

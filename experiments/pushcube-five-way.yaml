@@ -6,7 +6,7 @@
 # for the two tuned methods and 3 for the others. Held-out success on 50 episodes from seed 300000.
 #   structrl sweep --spec experiments/pushcube-five-way.yaml
 name: pushcube-five-way
-checkpoint: runs/sft10/PushCube-v1/checkpoints/latest
+checkpoint: docs/data/checkpoints/sft10-PushCube-v1-seed0  # committed (its README.md)
 train: {total_env_steps: 300000, eval_every: 6, eval_episodes: 20, tensorboard: false, ppo.actor_lr: 5.0e-6}
 heldout: {episodes: 50, seed: 300000}
 arms:
