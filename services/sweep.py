@@ -211,8 +211,9 @@ def collect(spec: SweepSpec, run_dir: Path) -> Path:
 
 def run_sweep(spec: SweepSpec, *, dry_run: bool = False) -> dict:
     """Every unfinished run of the spec, one after another; returns what ran and what was skipped."""
-    spec.data_dir.mkdir(parents=True, exist_ok=True)
-    (spec.data_dir / "sweep.yaml").write_text(spec.spec_text)
+    if not dry_run:  # a dry run prints the plan and writes nothing
+        spec.data_dir.mkdir(parents=True, exist_ok=True)
+        (spec.data_dir / "sweep.yaml").write_text(spec.spec_text)
     done, ran = [], []
     plan = spec.runs()
     for i, (arm, seed) in enumerate(plan, 1):

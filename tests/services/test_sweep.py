@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.sweep import flag_args, load_spec, run_id
+from services.sweep import flag_args, load_spec, run_id, run_sweep
 
 
 def _write(tmp_path: Path, spec: dict) -> Path:
@@ -60,6 +60,18 @@ def test_train_flags_are_spelled_as_tyro_reads_them():
 def test_a_malformed_spec_is_refused_naming_what_is_wrong(tmp_path, spec, match):
     with pytest.raises(ValueError, match=match):
         load_spec(_write(tmp_path, spec))
+
+
+def test_a_dry_run_prints_every_command_and_writes_nothing(tmp_path, capsys):
+    spec = load_spec(_write(tmp_path, {"name": "d", "checkpoint": "ck", "seeds": [0, 1],
+                                       "out_dir": str(tmp_path / "runs"), "data_dir": str(tmp_path / "data"),
+                                       "grid": {"method": ["gaussian", "structrl"]}}))  # fmt: skip
+    result = run_sweep(spec, dry_run=True)
+    printed = capsys.readouterr().out
+    assert result["ran"] == [] and result["skipped"] == []
+    assert printed.count("== sweep d: run ") == 4 and printed.count(" train ") == 4
+    assert "--run-id structrl-s1" in printed
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.yaml"]
 
 
 def _sweep(spec_path: Path, cwd: Path) -> subprocess.CompletedProcess:
