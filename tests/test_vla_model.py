@@ -174,6 +174,62 @@ def test_the_prompt_and_the_images_reach_the_actions(family):
     assert not torch.allclose(v, v_image, atol=1e-4)
 
 
+def reference_pooled_prefix(model: Pi0Flow, obs: Observation) -> torch.Tensor:
+    """The VLM alone over the prefix, bidirectional among its real tokens (the prefix rows of the
+    joint forward above, which never see the suffix), its final norm, then a loop that averages
+    each row's real tokens."""
+    cfg = model.config
+    hp, pad, _ = model.embed_prefix(obs)
+    b, p, _ = hp.shape
+    allowed = pad[:, None, :].expand(b, p, p)
+    pos = pad.long().cumsum(1) - 1
+    lm = model.paligemma.language_model
+    hd, heads = cfg.vlm.head_dim, cfg.vlm.heads
+    for vl in lm.layers:
+        x = _rms(hp, vl.input_layernorm.weight)
+        q = vl.self_attn.q_proj(x).view(b, p, heads, hd).transpose(1, 2)
+        k = vl.self_attn.k_proj(x).view(b, p, -1, hd).transpose(1, 2)
+        v = vl.self_attn.v_proj(x).view(b, p, -1, hd).transpose(1, 2)
+        q, k = _rope(q, pos), _rope(k, pos)
+        k, v = k.expand(-1, heads, -1, -1), v.expand(-1, heads, -1, -1)  # one KV head
+        scores = (q @ k.transpose(-1, -2)) / math.sqrt(hd)
+        att = scores.masked_fill(~allowed[:, None], float("-inf")).softmax(-1) @ v
+        hp = hp + vl.self_attn.o_proj(att.transpose(1, 2).reshape(b, p, heads * hd))
+        hp = hp + _mlp(vl.mlp, _rms(hp, vl.post_attention_layernorm.weight))
+    hidden = _rms(hp, lm.norm.weight)
+    rows = []
+    for i in range(b):
+        real = [hidden[i, j] for j in range(p) if pad[i, j]]
+        rows.append(sum(real) / len(real))
+    return torch.stack(rows)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_the_critic_features_are_the_mean_vlm_hidden_over_the_real_prefix_tokens(family):
+    model = _model(family)
+    obs = _obs()
+    assert not obs_pad_is_full(model, obs), "the test needs padded prompt tokens"
+    with torch.no_grad():
+        ctx = model.encode(obs)
+        got = model.critic_features(ctx)
+        torch.testing.assert_close(got, reference_pooled_prefix(model, obs), atol=2e-5, rtol=1e-4)
+        assert got.shape == (3, model.critic_dim) and model.critic_dim == model.config.vlm.width
+        if family == "pi05":  # its value features are the same pooled prefix
+            torch.testing.assert_close(model.pooled(ctx), got, rtol=0, atol=0)
+        # a function of the VLM alone: another action expert gives the same features
+        for p in model.expert_parameters():
+            p.add_(torch.randn_like(p))
+        ctx2 = model.encode(obs)
+        torch.testing.assert_close(model.critic_features(ctx2), got, rtol=0, atol=0)
+        if family == "pi0":  # whose value features read the expert
+            assert not torch.allclose(model.pooled(ctx2), model.pooled(ctx))
+        torch.testing.assert_close(model.critic_features(ctx[torch.tensor([2, 0])]), got[[2, 0]])
+    # the prefix cache is frozen with the VLM, LoRA adapters in it make it trainable
+    assert model.context_frozen
+    assert not _model(family, freeze_vlm=False).context_frozen
+    assert not _model(family, lora_rank=2).context_frozen
+
+
 # ---------------------------------------------------------------------------- exploration
 @pytest.mark.parametrize("family", FAMILIES)
 @pytest.mark.parametrize("method", ["structrl", "gaussian", "flow_sde"])

@@ -9,7 +9,9 @@ A model exposes
   0-d time for the whole batch (an adapter that needs rows can `t.expand(B)`), training passes
   a time per row;
 - `chunk_size`, `action_dim`, `action_groups`, `hidden_dim`, and `context_dim` (the width of
-  `pooled(ctx)`, read by value heads and critics);
+  `pooled(ctx)`, read by value heads); `critic_features(ctx)` [B, critic_dim] for AWAC's critic
+  (`pooled` unless a family says otherwise) and `context_frozen` (a context encoded without
+  gradients serves a training step too);
 - `image_size`: the side of the square RGB images `encode` reads (None: it reads the state only);
 - `state_dim`: the width of the normalised state `encode` reads; a model trained on several tasks
   has its widest task's, and `structrl.acting.model_input` zero-pads a narrower task's state;
@@ -112,3 +114,20 @@ class FlowModel(nn.Module, abc.ABC):
         """A single feature vector [B, context_dim] per observation (value heads read this); this
         default is for token contexts, a family with another context overrides it."""
         return ctx.mean(dim=1)
+
+    @property
+    def critic_dim(self) -> int:
+        """The width of `critic_features`."""
+        return self.context_dim
+
+    def critic_features(self, ctx: Context) -> torch.Tensor:
+        """The observation features [B, critic_dim] an AWAC critic reads (computed without gradients):
+        `pooled(ctx)` by default; a VLA's pooled VLM prefix."""
+        return self.pooled(ctx)
+
+    @property
+    def context_frozen(self) -> bool:
+        """Whether no trainable parameter takes part in the context `velocity` reads, so that a
+        context encoded without gradients serves a training step too (a VLA with a frozen VLM).
+        False by default: the small decoder's encoder trains."""
+        return False

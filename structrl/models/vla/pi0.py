@@ -24,7 +24,7 @@ dimensions are held at their clean value 0, never integrated). The state is zero
 Value features (`pooled`): pi0.5 reads the prefix (the mean of the VLM's final hidden over the
 real prefix tokens, width vlm.width); pi0 reads the action expert's output at the state token,
 which attends only to the prefix and itself, so it is a function of the observation alone
-(width expert.width).
+(width expert.width). An AWAC critic reads the pooled prefix for both (`critic_features`).
 
 transformers is imported when a model is built, not with this module: the model registry lists
 these families without loading it.
@@ -57,8 +57,10 @@ class PrefixContext:
 
     keys / values: per layer [B, KV, P, head_dim], rotated; pad [B, P] True at real prefix
     tokens; state [B, max_state_dim] (pi0's state token input; None for pi0.5); features
-    [B, context_dim] (`Pi0Flow.pooled`). Samplers treat it as a batch: `shape[0]`, `device`,
-    `ctx[rows]` and `repeat_interleave(n, dim=0)` act on the rows of every tensor.
+    [B, context_dim] (`Pi0Flow.pooled`); prefix_features [B, vlm.width], the mean of the VLM's
+    final hidden over the real prefix tokens (`Pi0Flow.critic_features`; pi0.5's `features`).
+    Samplers treat it as a batch: `shape[0]`, `device`, `ctx[rows]` and
+    `repeat_interleave(n, dim=0)` act on the rows of every tensor.
     """
 
     keys: list[torch.Tensor]
@@ -66,6 +68,7 @@ class PrefixContext:
     pad: torch.Tensor
     state: torch.Tensor | None
     features: torch.Tensor
+    prefix_features: torch.Tensor
 
     @property
     def shape(self) -> torch.Size:
@@ -82,6 +85,7 @@ class PrefixContext:
             pad=fn(self.pad),
             state=None if self.state is None else fn(self.state),
             features=fn(self.features),
+            prefix_features=fn(self.prefix_features),
         )
 
     def __getitem__(self, rows) -> PrefixContext:
@@ -300,14 +304,12 @@ class Pi0Flow(FlowModel):
             embeds, pad, state = self.embed_prefix(obs)
             hidden, keys, values = prefix_forward(self.paligemma.language_model, embeds, pad,
                                                   gradient_checkpointing=self._checkpointing)  # fmt: skip
+            real = pad[..., None].to(hidden.dtype)
+            pooled_prefix = ((hidden * real).sum(1) / real.sum(1).clamp_min(1.0)).float()
             ctx = PrefixContext(keys=keys, values=values, pad=pad, state=None if self.PI05 else state,
-                                features=hidden.new_zeros(0))  # fmt: skip
-            if self.PI05:
-                real = pad[..., None].to(hidden.dtype)
-                features = (hidden * real).sum(1) / real.sum(1).clamp_min(1.0)
-            else:
-                features = self._suffix(self._state_token(state), ctx, None)[:, 0]
-        ctx.features = features.float()
+                                features=pooled_prefix, prefix_features=pooled_prefix)  # fmt: skip
+            if not self.PI05:
+                ctx.features = self._suffix(self._state_token(state), ctx, None)[:, 0].float()
         return ctx
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: PrefixContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -333,6 +335,22 @@ class Pi0Flow(FlowModel):
 
     def pooled(self, ctx: PrefixContext) -> torch.Tensor:
         return ctx.features
+
+    @property
+    def critic_dim(self) -> int:
+        return self.config.vlm.width
+
+    def critic_features(self, ctx: PrefixContext) -> torch.Tensor:
+        """The pooled VLM prefix [B, vlm.width] (the paper's AWAC critic input, "the cached pooled
+        PaliGemma feature"): a function of the observation and the VLM alone, so with the VLM frozen
+        it stays fixed while the action expert trains (pi0's `pooled` reads the expert)."""
+        return ctx.prefix_features
+
+    @property
+    def context_frozen(self) -> bool:
+        """No trainable parameter reaches the prefix cache `velocity` reads: the VLM (and any LoRA
+        adapter in it) is frozen."""
+        return not any(p.requires_grad for p in self.vlm_parameters())
 
     def check_prompt(self, prompt: str, state: np.ndarray | None = None) -> None:
         """Raise ValueError, saying why, when `encode` could not tokenize `prompt` (a word outside
