@@ -154,10 +154,10 @@ class Evaluator:
         from structrl.evaluation import evaluate
 
         try:
-            v, tensors, _ = self.redis(lambda: self.weights.load(version))
+            v, tensors, config = self.redis(lambda: self.weights.load(version))
         finally:
             self.redis(lambda: self.weights.unpin(version))  # pinned by the trainer when it queued this evaluation
-        self.agent.load_tensors(tensors)
+        self.agent.load_versioned(tensors, config, source=f"version {v}")
         report = evaluate(lambda obs, gen: self.agent.act(obs, generator=gen, explore=False)[0], self.env, seeds)
         return {"version": v, "success_at_end": report.success_at_end, "success_once": report.success_once,
                 "mean_length": report.mean_length, "episodes": report.num_episodes}  # fmt: skip

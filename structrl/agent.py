@@ -6,6 +6,10 @@ Tensor names are prefixed: "model." (the flow decoder), "scheme." (noise paramet
 under the plain names an SFT checkpoint uses (so `FlowPolicy.from_checkpoint` reads either) and
 the scheme and value tensors as its extra weights. The model is built through the model registry
 from the family the checkpoint or config names.
+
+A weight version (`versioned`, `load_versioned`) of an agent whose model has frozen parameters (a
+VLA's frozen VLM) carries the other tensors only, with the frozen part's identity in its config
+(`structrl.frozen_base`); the reader keeps its own frozen part after checking that identity.
 """
 
 from __future__ import annotations
@@ -19,9 +23,17 @@ import torch
 from torch import nn
 
 from structrl.acting import act
-from structrl.checkpoint import Checkpoint, PolicyConfig, load_checkpoint, load_weights_strict, save_checkpoint
+from structrl.checkpoint import (
+    Checkpoint,
+    PolicyConfig,
+    check_weights_strict,
+    load_checkpoint,
+    load_weights_strict,
+    save_checkpoint,
+)
 from structrl.data.normalize import NormStats
 from structrl.exploration import ExplorationScheme, Sampled, make_scheme
+from structrl.frozen_base import FROZEN_BASE, FrozenBase, merge
 from structrl.models.base import FlowModel
 from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
 from structrl.models.value import ValueHead
@@ -73,6 +85,7 @@ class Agent(nn.Module):
         self.stats = stats
         self.policy = policy
         self.exploration = exploration
+        self._frozen: tuple[tuple[str, ...], FrozenBase] | None = None  # (names, their identity), hashed once
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
@@ -110,6 +123,56 @@ class Agent(nn.Module):
 
     def load_tensors(self, tensors: dict[str, torch.Tensor]) -> None:
         load_weights_strict(self, tensors, source="agent tensors")
+        self._frozen = None
+
+    # -- weight versions -------------------------------------------------------------------
+    def frozen_names(self) -> list[str]:
+        """The tensor names of the model's parameters that do not train (a VLA's frozen VLM, the
+        base weights under LoRA adapters); [] for the small decoder."""
+        return sorted(MODEL_PREFIX + n for n, p in self.model.named_parameters(remove_duplicate=False)
+                      if not p.requires_grad)  # fmt: skip
+
+    def frozen_base(self, names: tuple[str, ...]) -> FrozenBase:
+        """The identity of this agent's tensors at `names` (sorted), hashed on the first call and
+        kept until `load_tensors` (training never changes a frozen tensor)."""
+        if self._frozen is None or self._frozen[0] != names:
+            own = self.state_dict()
+            self._frozen = (names, FrozenBase.of({k: own[k] for k in names}))
+        return self._frozen[1]
+
+    def versioned(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """(tensors, config) of one weight version: every tensor and `config_dict()` when nothing
+        is frozen (the small decoder), else the trainable share only, with the frozen part's
+        identity as `config["frozen_base"]`."""
+        names = tuple(self.frozen_names())
+        if not names:
+            return self.tensors(), self.config_dict()
+        frozen = set(names)
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k not in frozen}
+        return tensors, {**self.config_dict(), FROZEN_BASE: self.frozen_base(names).to_dict()}
+
+    def load_versioned(
+        self, tensors: dict[str, torch.Tensor], config: dict, *, base: Agent | None = None, source: str = "version"
+    ) -> None:
+        """Load a weight version (`versioned`'s output, e.g. from `WeightStore.load`). One over a
+        frozen base takes the tensors it lacks from `base` (default this agent: the checkpoint it
+        started from) once their identity equals the version's, else a ValueError naming both
+        (nothing is loaded)."""
+        if FROZEN_BASE not in config:
+            self.load_tensors(tensors)
+            return
+        want = FrozenBase.from_dict(config[FROZEN_BASE])
+        base = self if base is None else base
+        own = base.state_dict()
+        names = tuple(sorted(set(own) - set(tensors)))
+        have = base.frozen_base(names)
+        merged = merge(tensors, own, want, have=have, source=source)
+        if base is self:  # the frozen part is in place already: copy the shipped tensors only
+            check_weights_strict(own, merged, source="agent tensors")
+            self.load_state_dict(tensors, strict=False)
+        else:
+            self.load_tensors(merged)
+        self._frozen = (names, have)  # the frozen part is the base's, checked above
 
     def config_dict(self) -> dict:
         return {"family": family_of(self.model), "model": self.model.config.to_dict(), "policy": asdict(self.policy),

@@ -91,7 +91,12 @@ class Checkpoint:
 
 def load_weights_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor], *, source: str = "") -> None:
     """Load weights, naming every missing, unexpected or mis-shaped tensor on mismatch."""
-    own = model.state_dict()
+    check_weights_strict(model.state_dict(), weights, source=source)
+    model.load_state_dict(weights)
+
+
+def check_weights_strict(own: dict[str, torch.Tensor], weights: dict[str, torch.Tensor], *, source: str = "") -> None:
+    """CheckpointError naming every tensor of `weights` missing, unexpected or mis-shaped against `own`."""
     missing = sorted(set(own) - set(weights))
     unexpected = sorted(set(weights) - set(own))
     shapes = [
@@ -108,7 +113,6 @@ def load_weights_strict(model: torch.nn.Module, weights: dict[str, torch.Tensor]
         if shapes:
             parts.append("shape mismatch " + "; ".join(shapes[:5]))
         raise CheckpointError(f"checkpoint {source} does not match the model: " + ", ".join(parts))
-    model.load_state_dict(weights)
 
 
 def flatten_state(state: dict, prefix: str = "") -> tuple[dict[str, torch.Tensor], dict]:

@@ -160,7 +160,9 @@ class PolicyEngine:
             )
         ):
             spare = Agent.from_config(config).to(self.device).eval()
-        spare.load_tensors(tensors)  # the active agent keeps serving meanwhile
+        # the active agent keeps serving meanwhile; a version over a frozen base takes that part
+        # from it (the checkpoint the server started from), after checking its identity
+        spare.load_versioned(tensors, config, base=self._active, source=f"version {version}")
         with self._lock:
             self._spare, self._active = self._active, spare
             self._config = config

@@ -39,6 +39,7 @@ def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
     from services.presets import method
     from structrl.agent import Agent
     from structrl.checkpoint import load_checkpoint
+    from structrl.frozen_base import FROZEN_BASE, FrozenBase
 
     if cfg.checkpoint is not None:
         exploration = method(cfg.method, cfg.sigma) if cfg.method else None
@@ -52,6 +53,11 @@ def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
         log.info("waiting for run %s to publish weights", cfg.run)
         store.wait_for_newer(0, min(cfg.poll_s * 5, max(deadline - time.monotonic(), 0.1)))
     version, tensors, config = store.load()
+    if FROZEN_BASE in config:
+        base = FrozenBase.from_dict(config[FROZEN_BASE])
+        raise ValueError(f"run {cfg.run!r} publishes the trainable tensors only, over a frozen base "
+                         f"({base.describe()}): serve it with --checkpoint <the checkpoint the run started "
+                         f"from> --run {cfg.run}")  # fmt: skip
     agent = Agent.from_config(config)
     agent.load_tensors(tensors)
     return agent, version

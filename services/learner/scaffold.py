@@ -6,7 +6,9 @@
   from the given checkpoint
 - save: a checkpoint with the learner's train state, then `latest` pointed at it
 - publish: the agent's weights as the next version of the run's weight store; versions continue
-  after the newest one in the store, so a restarted learner neither repeats nor reuses one
+  after the newest one in the store, so a restarted learner neither repeats nor reuses one; a
+  VLA with a frozen VLM publishes its trainable share over the frozen base's identity
+  (`structrl.frozen_base`)
 - metrics: the process's Prometheus registry served on a port, its address recorded in the
   run's `metrics_targets` hash under the learner's name
 - one Redis-outage policy: every Redis operation goes through one `RedisRetry`, which waits
@@ -96,8 +98,11 @@ class LearnerScaffold:
         return str(save_as_latest(self.checkpoint_dir, step, write))
 
     def publish(self, agent: Agent) -> int:
-        """Publish the agent's weights as the next version, idempotently, through the retry."""
-        publish = partial(self.weights.publish, agent.tensors(), config=agent.config_dict(), version=self.version + 1,
+        """Publish the agent's weights as the next version, idempotently, through the retry: every
+        tensor, or with a frozen VLM the trainable share and the frozen part's identity
+        (`Agent.versioned`); readers keep the frozen part of the checkpoint they started from."""
+        tensors, config = agent.versioned()
+        publish = partial(self.weights.publish, tensors, config=config, version=self.version + 1,
                           keep=self.keep_versions, idempotent=True)  # fmt: skip
         self.version = self.redis(publish)
         return self.version

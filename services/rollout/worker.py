@@ -78,8 +78,9 @@ class RolloutWorker:
         latest = self.redis(self.weights.latest_version)
         if latest is None or latest <= self.version:
             return False
-        version, tensors, _ = self.redis(self.weights.load)  # the newest (retried if pruned under us)
-        self.agent.load_tensors(tensors)
+        version, tensors, config = self.redis(self.weights.load)  # the newest (retried if pruned under us)
+        # over a frozen base: the frozen VLM stays the checkpoint's, and another base is refused
+        self.agent.load_versioned(tensors, config, source=f"run {self.run_id!r} version {version}")
         if self.version >= 0:  # publish-to-rollout latency (publisher's and worker's wall clocks)
             self._latencies.append(time.time() - self.redis(lambda: self.weights.info(version)).created)
         self.version = version
