@@ -2,22 +2,37 @@
 
 The learner computes each piece once (one encoder call for o_t and o_{t+C}, one trunk pass for
 V and both Q heads, the target's trunk over both observations in one product, the twin heads
-in one matrix product, one foreach Polyak step). `reference_update` is the plain form: every
-value through `ChunkCritic.q` / `ChunkCritic.v`, the features of each observation on their
-own, a Polyak loop parameter by parameter. From the same weights and generator, both must give
-the same losses, diagnostics, parameters, targets and optimiser states to float tolerance.
+in one matrix product, one foreach Polyak step; for a VLA with a frozen VLM, o_t's prefix cache
+encoded once for the critic and the actor). `reference_update` is the plain form: every value
+through `ChunkCritic.q` / `ChunkCritic.v`, the features of each observation on their own, a
+Polyak loop parameter by parameter, and the actor's context encoded again with gradients. From
+the same weights and generator, both must give the same losses, diagnostics, parameters,
+targets and optimiser states to float tolerance.
 """
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
+from vla_checkpoints import tiny_vla_checkpoint
 
 from structrl.agent import ExplorationSpec
 from structrl.algos.awac import critic_losses, q_target
+from structrl.envs.instructions import TASK_INSTRUCTIONS
 from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 from structrl.models.base import Observation
+from structrl.transitions import (
+    PROMPT,
+    PROMPT_BYTES,
+    PROMPT_LEN,
+    image_field,
+    pack_prompts,
+    prompt_bytes,
+    unpack_prompts,
+)
 
 S, C, D = 12, 5, 7
 UPDATE = AWACUpdateConfig(critic_hidden=48)
@@ -28,9 +43,11 @@ def reference_update(learner: AWACLearner, batch: dict[str, np.ndarray], *, acto
     b = learner._tensors(batch)  # the same tensors and generator draws
     cfg = learner.cfg.loss
     model = learner.agent.model
+    obs = b.get("obs", Observation(state=b["state"]))  # a VLA's frames and prompt, else the state
+    next_obs = b.get("next_obs", Observation(state=b["next_state"]))
     with torch.no_grad():
-        feat = model.pooled(model.encode(Observation(state=b["state"])))
-        feat_next = model.pooled(model.encode(Observation(state=b["next_state"])))
+        feat = model.critic_features(model.encode(obs))
+        feat_next = model.critic_features(model.encode(next_obs))
         v_next = learner.target.v(feat_next, b["next_state"])
         y = q_target(b["rewards"], b["steps"], b["terminal"], v_next, cfg.gamma)
         tq1, tq2 = learner.target.q(feat, b["state"], b["action"])
@@ -48,8 +65,8 @@ def reference_update(learner: AWACLearner, batch: dict[str, np.ndarray], *, acto
     learner.critic_updates += 1
     out = {"loss_q": float(terms.loss_q.detach()), "loss_v": float(terms.loss_v.detach()),
            "critic_grad_norm": float(norm), **{k: float(x) for k, x in terms.diagnostics.items()}}  # fmt: skip
-    if actor:
-        out.update(learner._actor_step(b, q_min - v.detach()))  # the actor step is shared
+    if actor:  # the actor step is shared; without a context it encodes o_t again, with gradients
+        out.update(learner._actor_step(b, q_min - v.detach()))
     return out
 
 
@@ -74,20 +91,20 @@ def _close(a: torch.Tensor, b: torch.Tensor, name: str) -> None:
     torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5, msg=lambda m: f"{name}: {m}")
 
 
-def test_the_update_equals_the_reference_losses_step_by_step(checkpoint):
-    fast, ref = _learner(checkpoint), _learner(checkpoint)
+def _run_both(fast: AWACLearner, ref: AWACLearner, batches, *, warmup: int) -> None:
+    """The same minibatches through the learner and the reference: the same diagnostics each step,
+    then the same critics, targets, models, optimiser states and generators."""
     for name, x in fast.critic.state_dict().items():  # the same start
         torch.testing.assert_close(x, ref.critic.state_dict()[name], rtol=0, atol=0)
-    rng = np.random.default_rng(0)
-    for step in range(6):
-        batch = _batch(rng, 64)
-        actor = step >= 3
+    for step, batch in enumerate(batches):
+        actor = step >= warmup
         got = fast.update(batch, actor=actor)
         want = reference_update(ref, batch, actor=actor)
         assert got.keys() == want.keys()
         for k in want:
             assert got[k] == pytest.approx(want[k], rel=1e-4, abs=1e-5), (step, k)
-    assert (fast.critic_updates, fast.actor_updates) == (ref.critic_updates, ref.actor_updates) == (6, 3)
+    want_counts = (len(batches), len(batches) - warmup)
+    assert (fast.critic_updates, fast.actor_updates) == (ref.critic_updates, ref.actor_updates) == want_counts
     for module in ("critic", "target"):
         want = getattr(ref, module).state_dict()
         for name, x in getattr(fast, module).state_dict().items():
@@ -100,3 +117,88 @@ def test_the_update_equals_the_reference_losses_step_by_step(checkpoint):
             for k in ("exp_avg", "exp_avg_sq"):
                 _close(st[k], want[i][k], f"{opt}[{i}].{k}")
     assert torch.equal(fast.generator.get_state(), ref.generator.get_state())
+
+
+def test_the_update_equals_the_reference_losses_step_by_step(checkpoint):
+    rng = np.random.default_rng(0)
+    _run_both(_learner(checkpoint), _learner(checkpoint), [_batch(rng, 64) for _ in range(6)], warmup=3)
+
+
+# ---------------------------------------------------------------------------- a VLA
+VLA_S, CAMERAS = 9, ("base", "hand")
+
+
+def _vla_batch(rng: np.random.Generator, n: int) -> dict[str, np.ndarray]:
+    """Replay rows of a VLA (`structrl.transitions`): both cameras' frames of o_t and o_{t+C} and
+    one prompt per transition (two tasks' instructions)."""
+    f32 = lambda *shape: rng.normal(size=shape).astype(np.float32)  # noqa: E731
+    frames = lambda: rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)  # noqa: E731
+    prompts = [TASK_INSTRUCTIONS["PushCube-v1" if i % 3 else "PickCube-v1"] for i in range(n)]
+    return {"obs_state": f32(n, VLA_S), "next_obs_state": f32(n, VLA_S), "action": 0.3 * f32(n, C, D),
+            "rewards": (rng.random((n, C)) < 0.2).astype(np.float32), "steps": rng.integers(1, C + 1, n),
+            "done": rng.random(n) < 0.2, "latent": f32(n, C, D), "has_latent": rng.random(n) < 0.8,
+            **{image_field(c, next_obs=nxt): frames() for c in CAMERAS for nxt in (False, True)},
+            **pack_prompts(prompts)}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def vla_checkpoints(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("awac-vla")
+    return {(family, frozen): str(tiny_vla_checkpoint(root / f"{family}-{frozen}", family=family, state_dim=VLA_S,
+                                                       cameras=CAMERAS, freeze_vlm=frozen))
+            for family, frozen in (("pi0", True), ("pi05", True), ("pi0", False))}  # fmt: skip
+
+
+def _vla_learner(path: str) -> AWACLearner:
+    torch.manual_seed(3)
+    return AWACLearner(t1_agent(path, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig(critic_hidden=32), seed=5)
+
+
+@pytest.mark.parametrize(("family", "frozen"), [("pi0", True), ("pi05", True), ("pi0", False)])
+def test_a_vla_update_equals_the_reference_and_trains_the_expert_and_not_a_frozen_vlm(family, frozen, vla_checkpoints):
+    """The prefix cache encoded once for critic and actor (frozen VLM) gives what encoding the
+    actor's observations again with gradients gives; an unfrozen VLM is encoded again and trains."""
+    fast, ref = _vla_learner(vla_checkpoints[family, frozen]), _vla_learner(vla_checkpoints[family, frozen])
+    model = fast.agent.model
+    assert model.context_frozen == frozen and fast.critic.trunk[0].in_features == model.config.vlm.width + VLA_S
+    held = {id(p) for g in fast.actor_opt.param_groups for p in g["params"]}
+    assert {id(p) for p in model.expert_parameters()} <= held
+    assert (not held & {id(p) for p in model.vlm_parameters()}) == frozen
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    rng = np.random.default_rng(1)
+    _run_both(fast, ref, [_vla_batch(rng, 6) for _ in range(3)], warmup=1)
+    after = model.state_dict()
+    vlm = [k for k in before if k.startswith("paligemma.")]
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert vlm and (not moved & set(vlm)) == frozen
+    assert all(p.grad is None for p in model.vlm_parameters()) == frozen
+    expert = "state_proj.weight" if family == "pi0" else "time_mlp_in.weight"
+    for name in ("action_out_proj.weight", "action_in_proj.weight", "expert.layers.0.mlp.down_proj.weight", expert):
+        assert name in moved, name
+
+
+def test_a_vla_minibatch_without_frames_or_prompt_is_an_error_naming_them(vla_checkpoints):
+    learner = _vla_learner(vla_checkpoints["pi0", True])
+    batch = _vla_batch(np.random.default_rng(2), 4)
+    for missing in ("next_obs_images/hand", "prompt_len"):
+        with pytest.raises(ValueError, match=re.escape(f"'{missing}'")):
+            learner.update({k: v for k, v in batch.items() if k != missing}, actor=True)
+    assert learner.critic_updates == 0
+
+
+def test_prompts_round_trip_through_fixed_width_rows_and_bad_ones_are_named():
+    prompts = ["push the cube", "", "é" * 512, TASK_INSTRUCTIONS["PickCube-v1"]]
+    packed = pack_prompts(prompts)
+    assert packed[PROMPT].shape == (4, PROMPT_BYTES) and packed[PROMPT].dtype == np.uint8
+    assert packed[PROMPT_LEN].tolist() == [13, 0, 1024, len(prompts[3])]
+    assert unpack_prompts(packed[PROMPT], packed[PROMPT_LEN]) == prompts
+    with pytest.raises(ValueError, match="1026 bytes of UTF-8; a replay row stores at most 1024"):
+        prompt_bytes("é" * 513)
+    with pytest.raises(ValueError, match="not encodable as UTF-8"):
+        prompt_bytes("push \ud800")
+    bad = packed[PROMPT].copy()
+    bad[0, 0] = 0xFF
+    with pytest.raises(ValueError, match="not UTF-8"):
+        unpack_prompts(bad, packed[PROMPT_LEN])
+    with pytest.raises(ValueError, match="lengths must lie in"):
+        unpack_prompts(packed[PROMPT], packed[PROMPT_LEN] + 1)

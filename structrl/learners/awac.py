@@ -6,9 +6,17 @@ V to the expectile of the target Q, Polyak-averaged targets) and, when `actor`, 
 on the same minibatch: the log-prob of the stored chunk under the current policy, decoded in one
 Euler step (T = 1) from the stored latent x1, weighted by exp(A / beta). A minibatch is the
 replay's numpy columns (obs_state, next_obs_state, action in env units, rewards [B, C], steps,
-done, latent, has_latent). `train_state()` / `load_train_state()` carry the critic, its target,
-both optimisers and the generator through a checkpoint, so a restored learner takes the same
-next step to the bit.
+done, latent, has_latent; for a VLA also each camera's frames of both observations and the
+prompt, `structrl.transitions`). `train_state()` / `load_train_state()` carry the critic, its
+target, both optimisers and the generator through a checkpoint, so a restored learner takes the
+same next step to the bit.
+
+A VLA (pi0 / pi0.5) trains its action expert (with the VLM frozen, its default): the critic
+reads the pooled VLM prefix of o_t and o_{t+C} (`FlowModel.critic_features`, encoded without
+gradients) and the state; o_t's prefix cache is encoded once per minibatch and, with a frozen VLM
+(`FlowModel.context_frozen`), serves the actor's last-step replay as well, so gradients reach the
+expert and the projections around it and never the VLM. The optimiser holds the trainable
+parameters only.
 """
 
 from __future__ import annotations
@@ -19,11 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from structrl.acting import model_input
 from structrl.agent import Agent, ExplorationSpec
 from structrl.algos.awac import AWACConfig, ChunkCritic, actor_loss, critic_losses, make_target, polyak_update, q_target
 from structrl.checkpoint import load_checkpoint
 from structrl.exploration import Sampled
-from structrl.models.base import Observation
+from structrl.models.base import Context, Observation
 from structrl.train_state import (
     GENERATOR,
     module_tensors,
@@ -32,6 +41,7 @@ from structrl.train_state import (
     restore_optimizer,
     snapshot,
 )
+from structrl.transitions import PROMPT, PROMPT_LEN, image_field, unpack_prompts
 
 
 @dataclass(frozen=True)
@@ -62,18 +72,23 @@ class AWACLearner:
     def __init__(
         self, agent: Agent, cfg: AWACUpdateConfig, *, device: str | torch.device = "cpu", seed: int = 0
     ) -> None:
-        if agent.model.image_size is not None:
-            raise ValueError("the AWAC learner reads state observations; this policy reads images")
+        # a VLA's named cameras (and its prompt) are what its minibatches carry besides the state
+        self.cameras = tuple(getattr(agent.model, "cameras", ()))
+        if agent.model.image_size is not None and not self.cameras:
+            raise ValueError("the AWAC learner reads state observations or a VLA's named cameras; this policy reads "
+                             "the small decoder's rgb image")  # fmt: skip
         if agent.policy.denoise_steps != 1:
             raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
         self.cfg = cfg
         self.device = torch.device(device)
         self.agent = agent.to(self.device)
         model = agent.model
-        self.critic = ChunkCritic(model.context_dim, agent.stats.obs_dim, model.action_dim,
+        self.critic = ChunkCritic(model.critic_dim, agent.stats.obs_dim, model.action_dim,
                                   hidden=cfg.critic_hidden).to(self.device)  # fmt: skip
         self.target = make_target(self.critic)
-        actor_params = list(agent.model.parameters()) + list(agent.scheme.parameters())
+        # the trainable parameters only: a VLA's frozen VLM is none of them
+        trainable = [p for p in agent.model.parameters() if p.requires_grad]
+        actor_params = trainable + list(agent.scheme.parameters())
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr, fused=True)  # as in PPOLearner
         self._critic_params = list(self.critic.parameters())
         self.critic_opt = torch.optim.Adam(self._critic_params, lr=cfg.critic_lr, fused=True)
@@ -82,7 +97,9 @@ class AWACLearner:
         self.actor_updates = 0
 
     # -- batches ----------------------------------------------------------------------------
-    def _tensors(self, batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def _tensors(self, batch: dict[str, np.ndarray]) -> dict:
+        """The minibatch as tensors on the device; a VLA's also holds the model inputs of o_t and
+        o_{t+C} ("obs", "next_obs": `Observation`s with the frames by camera and the prompts)."""
         stats = self.agent.stats
         t = lambda x, dtype=torch.float32: torch.as_tensor(x, dtype=dtype, device=self.device)  # noqa: E731
         latent = t(batch["latent"])
@@ -91,7 +108,7 @@ class AWACLearner:
         if missing.any():
             fresh = torch.randn(latent.shape, generator=self.generator).to(self.device)
             latent = torch.where(missing[:, None, None], fresh, latent)
-        return {
+        out = {
             "state": t(stats.normalize_obs(batch["obs_state"])),
             "next_state": t(stats.normalize_obs(batch["next_obs_state"])),
             "action": t(stats.normalize_action(batch["action"])),  # executed chunk, policy space
@@ -100,6 +117,27 @@ class AWACLearner:
             "terminal": t(batch["done"], torch.bool),
             "latent": latent,
         }
+        if self.cameras:
+            out["obs"], out["next_obs"] = self._observations(batch)
+        return out
+
+    def _observations(self, batch: dict[str, np.ndarray]) -> tuple[Observation, Observation]:
+        """A VLA's model inputs of o_t and o_{t+C}: the state as the model reads it (normalised,
+        padded to a multi-task model's width), each camera's frames and the transition's prompt."""
+        fields = [PROMPT, PROMPT_LEN] + [image_field(c, next_obs=n) for n in (False, True) for c in self.cameras]
+        missing = [f for f in fields if f not in batch]
+        if missing:
+            raise ValueError(f"the minibatch lacks {missing}: this policy reads cameras {list(self.cameras)} and a "
+                             "prompt (transitions posted without them?)")  # fmt: skip
+        prompts = unpack_prompts(batch[PROMPT], batch[PROMPT_LEN])
+        model, stats = self.agent.model, self.agent.stats
+
+        def observation(state: str, *, next_obs: bool) -> Observation:
+            obs = {"state": batch[state], "prompt": prompts,
+                   "images": {c: batch[image_field(c, next_obs=next_obs)] for c in self.cameras}}  # fmt: skip
+            return model_input(stats, obs, self.device, state_dim=model.state_dim)
+
+        return observation("obs_state", next_obs=False), observation("next_obs_state", next_obs=True)
 
     # -- updates ----------------------------------------------------------------------------
     def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
@@ -108,11 +146,19 @@ class AWACLearner:
         cfg = self.cfg.loss
         n = b["state"].shape[0]
         model = self.agent.model
+        ctx = None  # o_t's context, when the actor step can reuse it
         with torch.no_grad():
-            # the observation features of o_t and o_{t+C} in one encoder call (cached features: the
-            # critic never trains the encoder), then the target's embedding of both in one product
+            # the observation features of o_t and o_{t+C} (cached features: the critic never trains
+            # the encoder), then the target's embedding of both in one product
             states = torch.cat([b["state"], b["next_state"]])
-            inputs = torch.cat([model.pooled(model.encode(Observation(state=states))), states], dim=-1)
+            if self.cameras:  # a VLA: o_t's prefix cache is kept for the actor, o_{t+C}'s is only pooled
+                obs_ctx = model.encode(b["obs"])
+                next_features = model.critic_features(model.encode(b["next_obs"]))
+                features = torch.cat([model.critic_features(obs_ctx), next_features])
+                ctx = obs_ctx if model.context_frozen else None
+            else:  # in one encoder call
+                features = model.critic_features(model.encode(Observation(state=states)))
+            inputs = torch.cat([features, states], dim=-1)
             target_embedding = self.target.embed(inputs)
             v_next = self.target.value_of(target_embedding[n:])
             y = q_target(b["rewards"], b["steps"], b["terminal"], v_next, cfg.gamma)
@@ -130,12 +176,15 @@ class AWACLearner:
         out = {"loss_q": terms.loss_q.item(), "loss_v": terms.loss_v.item(), "critic_grad_norm": critic_norm.item(),
                **{k: x.item() for k, x in terms.diagnostics.items()}}  # fmt: skip
         if actor:
-            out.update(self._actor_step(b, q_min - v.detach()))
+            out.update(self._actor_step(b, q_min - v.detach(), ctx=ctx))
         return out
 
-    def _actor_step(self, b: dict[str, torch.Tensor], advantage: torch.Tensor) -> dict[str, float]:
+    def _actor_step(self, b: dict, advantage: torch.Tensor, *, ctx: Context | None = None) -> dict[str, float]:
+        """The actor update on `b`; `ctx`: o_t's context encoded without gradients, which a model
+        whose context is frozen can reuse (else o_t is encoded again, with gradients)."""
         agent = self.agent
-        ctx = agent.model.encode(Observation(state=b["state"]))
+        if ctx is None:
+            ctx = agent.model.encode(b["obs"] if "obs" in b else Observation(state=b["state"]))
         n = b["action"].shape[0]
         zeros = torch.zeros(n, device=self.device)
         stored = Sampled(action=b["action"], clean=b["action"], latent=b["latent"],
