@@ -12,6 +12,11 @@ VLA's observation adding each pair's camera frames and its task's instruction as
 (a VLA only: the small decoder reads no instruction) train one multi-task policy: every task is
 normalised with its own statistics (`SFTData`), its state zero-padded to the widest task's, and
 the checkpoint records each task's statistics (`Checkpoint.for_task`).
+
+`--init-from CKPT` starts a VLA from an existing pi0 / pi0.5 checkpoint instead of a preset's
+random weights (an imported openpi / LeRobot one, or one of our SFT / PPO checkpoints): the model
+is the checkpoint's family and config met with the demos' widths (`structrl.sft_init`), loaded
+with its weights strictly. A run's own latest checkpoint (resuming) takes precedence over it.
 """
 
 from __future__ import annotations
@@ -38,12 +43,15 @@ from structrl.data.dataset import ChunkBatch, DemoSet, load_demos, make_chunk_ba
 from structrl.data.normalize import NormStats
 from structrl.flow import flow_matching_loss, sample_flow_time
 from structrl.models.base import FlowModel, Observation
-from structrl.models.registry import DEFAULT_FAMILY, build_model
+from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
 from structrl.models.state_flow import FlowModelConfig
 from structrl.models.vla import VLA_PRESETS, WordTokenizer, preset_family, vla_preset, word_vocabulary
+from structrl.sft_init import InitCheckpoint, load_init, model_config_from, parse_camera_map
 from structrl.train_state import GENERATOR, optimizer_tensors, restore_optimizer, save_as_latest
 
 SMALL_POLICY = DEFAULT_FAMILY  # the small decoder's family name is also its --policy name
+DEFAULT_CHUNK_SIZE = 5
+DEFAULT_DENOISE_STEPS = 4
 
 
 @dataclass(frozen=True)
@@ -61,11 +69,19 @@ class SFTConfig:
     out_dir: str = "runs/sft/PushCube-v1"
     policy: str = SMALL_POLICY
     """transformer_flow (the small decoder, sized by --model.*) or a VLA preset: pi0-tiny, pi05-tiny,
-    pi0, pi05 (random weights; the demos must record camera frames)."""
-    image_size: int | None = None  # a VLA's image side (None: the preset's); the demos are recorded at it
+    pi0, pi05 (random weights; the demos must record camera frames). Not with --init-from."""
+    init_from: str | None = None
+    """A pi0 / pi0.5 checkpoint to start from (its family, config and weights): one that
+    `structrl import-checkpoint` wrote, or an SFT / PPO checkpoint (a directory or a `latest` file)."""
+    camera_map: tuple[str, ...] = ()
+    """With --init-from: DEMO=CHECKPOINT camera names (e.g. base=base_0_rgb hand=left_wrist_0_rgb);
+    an unmapped demo camera keeps its name. The trained model reads the demos' names."""
+    image_size: int | None = None  # a VLA's image side (None: the preset's or --init-from's); the demos' size
     train_vlm: bool = False  # a VLA: train the vision tower and language model too (default: frozen)
-    chunk_size: int = 5  # every family's (a VLA preset's own, e.g. pi0's 50, is replaced by it)
-    denoise_steps: int = 4
+    chunk_size: int | None = None
+    """Actions per chunk (None: 5, or --init-from's, which a given value must equal); a VLA preset's
+    own (e.g. pi0's 50) is replaced by it."""
+    denoise_steps: int | None = None  # the policy's T (None: 4, or --init-from's)
     model: ModelSize = field(default_factory=ModelSize)
     steps: int = 3000
     batch_size: int = 256
@@ -90,13 +106,20 @@ class SFTConfig:
         if self.policy != SMALL_POLICY and self.policy not in VLA_PRESETS:
             raise ValueError(f"SFTConfig.policy must be {SMALL_POLICY} or a VLA preset ({', '.join(VLA_PRESETS)}), "
                              f"got {self.policy!r}")  # fmt: skip
+        object.__setattr__(self, "camera_map", tuple(self.camera_map))
+        if self.init_from is not None and self.policy != SMALL_POLICY:
+            raise ValueError(f"SFTConfig.policy: --init-from builds the model from its checkpoint (family, sizes and "
+                             f"weights); leave --policy {self.policy} out")  # fmt: skip
+        if self.camera_map and self.init_from is None:
+            raise ValueError("SFTConfig.camera_map maps the demos' cameras to --init-from's; give --init-from")
+        parse_camera_map(self.camera_map)
         if len(self.demos) > 1 and not self.is_vla:
             raise ValueError(f"SFTConfig.demos: several demo directories train a multi-task VLA (--policy "
                              f"{', '.join(VLA_PRESETS)}); {SMALL_POLICY} reads no instruction")  # fmt: skip
         if self.image_size is not None and not self.is_vla:
             raise ValueError(f"SFTConfig.image_size sizes a VLA's images; {SMALL_POLICY} reads the state")
         for name in ("chunk_size", "denoise_steps", "steps", "batch_size", "checkpoint_every"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"SFTConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.lr > 0:
             raise ValueError(f"SFTConfig.lr must be > 0, got {self.lr}")
@@ -113,12 +136,19 @@ class SFTConfig:
 
     @property
     def is_vla(self) -> bool:
-        return self.policy != SMALL_POLICY
+        return self.policy != SMALL_POLICY or self.init_from is not None
 
     @property
     def family(self) -> str:
-        """The model registry's family of `policy`."""
+        """The model registry's family of `policy` (with --init-from: `load_init(...).family`)."""
+        if self.init_from is not None:
+            raise ValueError("SFTConfig.family: with --init-from the family is the checkpoint's")
         return preset_family(self.policy) if self.is_vla else SMALL_POLICY
+
+    @property
+    def source(self) -> str:
+        """The flag that names the model, as errors quote it."""
+        return f"--init-from {self.init_from}" if self.init_from is not None else f"--policy {self.policy}"
 
 
 def lr_factor(step: int, cfg: SFTConfig) -> float:
@@ -172,9 +202,11 @@ class SFTData:
                          "num_demos": len(t.demos.trajectories)} for t in self.tasks}  # fmt: skip
 
 
-def load_sft_data(cfg: SFTConfig) -> SFTData:
+def load_sft_data(cfg: SFTConfig, *, chunk_size: int | None = None) -> SFTData:
     """Every --demos directory, grouped by task and checked against the policy: one control mode;
-    for a VLA, frames of the same cameras at one size everywhere (`model_config` checks that size)."""
+    for a VLA, frames of the same cameras at one size everywhere (`model_config` checks that size).
+    Pairs are cut at `chunk_size` (None: `cfg.chunk_size`, else 5)."""
+    chunk_size = chunk_size or cfg.chunk_size or DEFAULT_CHUNK_SIZE
     by_task: dict[str, TaskDemos] = {}
     modes: dict[str, str] = {}
     for path in cfg.demos:
@@ -202,7 +234,7 @@ def load_sft_data(cfg: SFTConfig) -> SFTData:
         raise ValueError(f"SFTConfig.demos: the tasks' action widths differ ({sorted(widths)})")
     state_dim = max(t.stats.obs_dim for t in tasks)
     pad_to = state_dim if cfg.is_vla else None
-    batches = [make_chunk_batch(replace(t.demos, stats=t.stats), cfg.chunk_size, state_dim=pad_to) for t in tasks]
+    batches = [make_chunk_batch(replace(t.demos, stats=t.stats), chunk_size, state_dim=pad_to) for t in tasks]
     first = tasks[0].demos
     recorded = first.meta.get("env_info", {}).get("env_kwargs", {}).get("obs_mode")
     return SFTData(batch=ChunkBatch.concatenate(batches), tasks=tasks, control_mode=first.control_mode,
@@ -211,10 +243,10 @@ def load_sft_data(cfg: SFTConfig) -> SFTData:
 
 def _check_images(cfg: SFTConfig, path: str, demos: DemoSet, *, first: TaskDemos | None) -> None:
     if not demos.has_images:
-        raise ValueError(f"--policy {cfg.policy} reads camera images; {path} records none (record them with "
+        raise ValueError(f"{cfg.source} reads camera images; {path} records none (record them with "
                          "`structrl demos --cameras base hand --image-size 64`)")  # fmt: skip
     if demos.instruction is None:
-        raise ValueError(f"--policy {cfg.policy} reads the task's instruction; {path} names none")
+        raise ValueError(f"{cfg.source} reads the task's instruction; {path} names none")
     if first is not None and demos.cameras != first.demos.cameras:
         raise ValueError(f"SFTConfig.demos: {path} records cameras {list(demos.cameras)}, {first.paths[0]} "
                          f"{list(first.demos.cameras)}; every directory must record the same cameras")  # fmt: skip
@@ -223,22 +255,25 @@ def _check_images(cfg: SFTConfig, path: str, demos: DemoSet, *, first: TaskDemos
                          f"{first.demos.image_size} px; every directory must record one image size")  # fmt: skip
 
 
-def model_config(cfg: SFTConfig, data: SFTData):
-    """The config of the model `cfg.policy` names, for the data's widths and action groups."""
+def model_config(cfg: SFTConfig, data: SFTData, init: InitCheckpoint | None = None):
+    """The config of the model `cfg.policy` (or the checkpoint `init`) names, for the data's widths
+    and action groups."""
     from structrl.envs.groups import action_groups
 
     groups = action_groups(data.control_mode).to_dict()
+    if init is not None:
+        return model_config_from(cfg, data, init, groups)
     if not cfg.is_vla:
-        size = cfg.model
-        return FlowModelConfig(state_dim=data.state_dim, action_dim=data.action_dim, chunk_size=cfg.chunk_size,
+        size, chunk = cfg.model, cfg.chunk_size or DEFAULT_CHUNK_SIZE
+        return FlowModelConfig(state_dim=data.state_dim, action_dim=data.action_dim, chunk_size=chunk,
                                width=size.width, depth=size.depth, heads=size.heads, groups=groups)  # fmt: skip
     from structrl.envs.instructions import TASK_INSTRUCTIONS
 
     instructions = [*TASK_INSTRUCTIONS.values(), *(t.demos.instruction for t in data.tasks)]
     words = word_vocabulary(instructions, pi05=cfg.family == "pi05")
-    config = vla_preset(cfg.policy, action_dim=data.action_dim, state_dim=data.state_dim, chunk_size=cfg.chunk_size,
-                        cameras=data.cameras, groups=groups, freeze_vlm=not cfg.train_vlm,
-                        tokenizer=WordTokenizer(words).spec())  # fmt: skip
+    config = vla_preset(cfg.policy, action_dim=data.action_dim, state_dim=data.state_dim,
+                        chunk_size=cfg.chunk_size or DEFAULT_CHUNK_SIZE, cameras=data.cameras, groups=groups,
+                        freeze_vlm=not cfg.train_vlm, tokenizer=WordTokenizer(words).spec())  # fmt: skip
     if cfg.image_size is not None:
         config = replace(config, vision=replace(config.vision, image_size=cfg.image_size))
     if data.image_size != config.vision.image_size:
@@ -283,22 +318,42 @@ class PairSampler:
                            prompt=[str(p) for p in self.prompts[rows]])  # fmt: skip
 
 
+def build_sft_model(cfg: SFTConfig, data: SFTData, init: InitCheckpoint | None = None) -> FlowModel:
+    """The model SFT trains: a preset's (seeded random weights) or, with `init`, the checkpoint's
+    family and config for the data, with the checkpoint's weights loaded strictly. Every task's
+    instruction is checked against its tokenizer and token budget."""
+    family = init.family if init is not None else cfg.family
+    config = model_config(cfg, data, init)
+    torch.manual_seed(cfg.seed)
+    model = build_model(family, config)
+    if init is not None:
+        load_weights_strict(model, init.ckpt.weights, source=str(init.ckpt.path))
+    check_prompts(model, data)
+    return model
+
+
 def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None = None) -> Path:
     """Train (or resume) and return the final checkpoint directory. Every input is checked before
-    anything is written: a bad one is a ValueError naming it."""
-    data = load_sft_data(cfg)
-    family, model_cfg = cfg.family, model_config(cfg, data)
+    anything is written: a bad one is a ValueError naming it. A run's own latest checkpoint
+    (resuming) takes precedence over `cfg.init_from`, which must still agree with it."""
+    init = load_init(cfg)
+    data = load_sft_data(cfg, chunk_size=init.config.chunk_size if init is not None else None)
+    model = build_sft_model(cfg, data, init)
+    family, model_cfg = family_of(model), model.config
     primary = data.tasks[0]
-    policy_cfg = PolicyConfig(task=primary.task, control_mode=data.control_mode, denoise_steps=cfg.denoise_steps,
+    steps_t = cfg.denoise_steps or (init.ckpt.policy.denoise_steps if init is not None else DEFAULT_DENOISE_STEPS)
+    policy_cfg = PolicyConfig(task=primary.task, control_mode=data.control_mode, denoise_steps=steps_t,
                               obs_mode=data.obs_mode)  # fmt: skip
     samples = PairSampler(data.batch, vla=cfg.is_vla)
-    torch.manual_seed(cfg.seed)
-    model = build_model(family, model_cfg)
-    check_prompts(model, data)
     params = [p for p in model.parameters() if p.requires_grad]  # a frozen VLM is not the optimiser's
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
+    record = {"sft": _jsonable(asdict(cfg)), "num_demos": sum(len(t.demos.trajectories) for t in data.tasks),
+              "num_pairs": len(samples), "tasks": data.task_record()}  # fmt: skip
+    if init is not None:
+        record["sft"]["policy"] = None  # the model is the checkpoint's, not a preset's
+        record["init_from"] = init.record(dict(zip(model_cfg.cameras, init.config.cameras, strict=True)))
 
     latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
     if latest is not None:
@@ -319,9 +374,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     def save(at: int) -> Path:
         tensors, opt_scalars = optimizer_tensors(optimizer, "opt/")
         tensors[GENERATOR] = generator.get_state()
-        extra = {"sft": _jsonable(asdict(cfg)), "num_demos": sum(len(t.demos.trajectories) for t in data.tasks),
-                 "num_pairs": len(samples), "tasks": data.task_record()}  # fmt: skip
-        write = partial(save_checkpoint, model=model, policy=policy_cfg, stats=primary.stats, step=at, extra=extra,
+        write = partial(save_checkpoint, model=model, policy=policy_cfg, stats=primary.stats, step=at, extra=record,
                         train_tensors=tensors, train_scalars={"optimizer": opt_scalars})  # fmt: skip
         return save_as_latest(cfg.checkpoint_dir, at, write)
 

@@ -130,7 +130,8 @@ class JsonTokenizer:
             raise ValueError(f"prompt {text!r} cannot be encoded by the tokenizer: {e}") from None
         unk = self._unk_id  # type: ignore[attr-defined]
         if unk is not None and unk in enc.ids:
-            piece = enc.tokens[enc.ids.index(unk)]
+            start, end = enc.offsets[enc.ids.index(unk)]  # the text it came from (its token is the unknown one)
+            piece = text[start:end] or enc.tokens[enc.ids.index(unk)]
             raise ValueError(f"prompt piece {piece!r} is not in the tokenizer's vocabulary")
         return list(enc.ids)
 
