@@ -1,7 +1,7 @@
 """`import-checkpoint`: a tiny pi0 / pi0.5 written in openpi's and in LeRobot's layout (the peers'
-tensor names from a table written out here, their config and normalisation files) imports into
-a model with the source's outputs; the peers' normalisations are reproduced; bad input is one
-error line and nothing is written."""
+tensor names from the table in tests/vla_checkpoints.py, their config and normalisation files)
+imports into a model with the source's outputs; the peers' normalisations are reproduced; bad
+input is one error line and nothing is written."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 import torch
 import tyro
 from safetensors.torch import save_file
-from tokenizers import Regex, Tokenizer, models, normalizers, pre_tokenizers
+from vla_checkpoints import peer_tensors, write_tokenizer
 
 from services.import_checkpoint import ImportCheckpointConfig
 from structrl.checkpoint import load_checkpoint
@@ -27,46 +27,6 @@ INSTRUCTIONS = ("push the cube to the goal", "pick up the red cube and lift it")
 OPENPI_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
 LEROBOT_CAMERAS = ("base", "hand")
 TINY = ImportOptions(variants={"gemma_2b": TINY_VLM, "gemma_300m": TINY_EXPERT}, vision=TINY_VISION)
-
-# our name prefix -> the peer's, as openpi's convert_jax_model_to_pytorch.py writes them (LeRobot:
-# the same behind "model."; its transformers 5 drops the vision tower's "vision_model." level)
-PEER_PREFIXES = {
-    "paligemma.vision_tower.": "paligemma_with_expert.paligemma.model.vision_tower.vision_model.",
-    "paligemma.multi_modal_projector.": "paligemma_with_expert.paligemma.model.multi_modal_projector.",
-    "paligemma.language_model.": "paligemma_with_expert.paligemma.model.language_model.",
-    "expert.": "paligemma_with_expert.gemma_expert.model.",
-}
-
-
-def peer_tensors(model, layout: str) -> dict[str, torch.Tensor]:
-    out = {}
-    for name, t in model.state_dict().items():
-        for ours, peer in PEER_PREFIXES.items():
-            if name.startswith(ours):
-                peer = peer.replace("vision_tower.vision_model.", "vision_tower.") if layout == "lerobot" else peer
-                name = peer + name[len(ours) :]
-                break
-        out[("model." if layout == "lerobot" else "") + name] = t.clone()
-    p = "model." if layout == "lerobot" else ""
-    embed = out[p + "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"]
-    out[p + "paligemma_with_expert.paligemma.lm_head.weight"] = embed.clone()  # tied in PaliGemma
-    out[p + "paligemma_with_expert.gemma_expert.lm_head.weight"] = torch.randn(embed.shape[0], TINY_EXPERT.width)
-    if layout == "lerobot":  # the hub's files keep only the head of the tied pair
-        del out[p + "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"]
-    return out
-
-
-def write_tokenizer(words, path) -> None:
-    """A tokenizer.json giving WordTokenizer's ids (pad 0, bos 1, newline 2, then the words)."""
-    vocab = {w: i for i, w in enumerate(("<pad>", "<bos>", "\n", *words, "<unk>"))}
-    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
-    tok.normalizer = normalizers.Lowercase()
-    spaces, pieces = Regex(r"[^\S\n]+"), Regex(r"\w+|[^\w\s]|\n")  # newlines are tokens, other spaces split
-    tok.pre_tokenizer = pre_tokenizers.Sequence(
-        [pre_tokenizers.Split(spaces, behavior="removed"), pre_tokenizers.Split(pieces, behavior="isolated")]
-    )
-    path.mkdir(parents=True, exist_ok=True)
-    tok.save(str(path / "tokenizer.json"))
 
 
 def source_model(family: str, layout: str):
