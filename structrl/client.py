@@ -118,7 +118,9 @@ class ChunkTransition:
 
     obs / next_obs are state vectors [S]; action [C, D] is what was executed (env units, a
     human's steps included); rewards [C] per step (0 after `steps`); latent and latent_index
-    come from the /act answer the chunk started from.
+    come from the /act answer the chunk started from. A pi0 / pi0.5 policy also reads `images`
+    and `next_images` (camera -> uint8 [H, W, 3] at the policy's image size, `policy()["cameras"]`
+    and `["image_size"]`) and the chunk's `prompt`.
     """
 
     obs: np.ndarray
@@ -134,19 +136,43 @@ class ChunkTransition:
     transition_id: str
     intervention: bool = False
     demo: bool = False  # also keep in the demo buffer (e.g. one of the fastest successful episodes)
+    images: dict[str, np.ndarray] | None = None  # a VLA's frames of obs by camera
+    next_images: dict[str, np.ndarray] | None = None  # ... and of next_obs
+    prompt: str | None = None  # a VLA's task instruction (the same for obs and next_obs)
 
 
 def transitions_batch(rows: list[ChunkTransition]) -> dict:
-    """The columnar body POST /transitions takes, from a list of chunk transitions."""
+    """The columnar body POST /transitions takes, from a list of chunk transitions (with a VLA's
+    frames and prompt as `observation.images.<camera>` and `observation.prompt`, and likewise
+    for next_observation, when the rows carry them: all of them, or none)."""
     col = lambda name, dtype: np.asarray([getattr(r, name) for r in rows], dtype=dtype)  # noqa: E731
+    obs, nxt = {"state": col("obs", np.float32)}, {"state": col("next_obs", np.float32)}
+    images, next_images, prompt = (_optional_column(rows, name) for name in ("images", "next_images", "prompt"))
+    if images is not None:
+        obs["images"] = {c: np.stack([np.asarray(x[c]) for x in images]) for c in images[0]}
+    if next_images is not None:
+        nxt["images"] = {c: np.stack([np.asarray(x[c]) for x in next_images]) for c in next_images[0]}
+    if prompt is not None:
+        obs["prompt"] = nxt["prompt"] = prompt
     return {
-        "observation": {"state": col("obs", np.float32)}, "next_observation": {"state": col("next_obs", np.float32)},
+        "observation": obs, "next_observation": nxt,
         "action": col("action", np.float32), "rewards": col("rewards", np.float32), "steps": col("steps", np.int64),
         "done": col("done", bool), "truncated": col("truncated", bool), "latent": col("latent", np.float32),
         "latent_index": col("latent_index", np.int64), "intervention": col("intervention", bool),
         "demo": col("demo", bool), "policy_version": col("policy_version", np.int64),
         "transition_id": [r.transition_id for r in rows],
     }  # fmt: skip
+
+
+def _optional_column(rows: list[ChunkTransition], name: str) -> list | None:
+    """The rows' values of an optional field; None when no row has it, ValueError when some lack it."""
+    values = [getattr(r, name) for r in rows]
+    given = sum(v is not None for v in values)
+    if given == 0:
+        return None
+    if given < len(values):
+        raise ValueError(f"ChunkTransition.{name}: {given} of {len(values)} rows have it (all or none)")
+    return values
 
 
 class PolicyClient:

@@ -30,6 +30,7 @@ from services.inference.schema import (
     PolicySpec,
 )
 from structrl.api import FLOAT32_MAX, ActResult, ErrorBody
+from structrl.transitions import PROMPT_BYTES
 
 JSON = "application/json"
 METRICS_TYPE = "text/plain"  # the Prometheus text exposition format (its version is a media type parameter)
@@ -79,9 +80,12 @@ def _nullable(schema: dict) -> dict:
     return {"anyOf": [schema, {"type": "null"}]}
 
 
-def _observation(spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_single: bool = False) -> dict:
+def _observation(
+    spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_single: bool = False, stored: bool = False
+) -> dict:
     """An observation map. `rows`: the batch axis' length range; with `batched_or_single`, a
-    single observation without the axis is accepted too."""
+    single observation without the axis is accepted too; `stored` (a /transitions observation):
+    named cameras at the policy's image size, the replay row's."""
     s, side = spec.obs_dim, spec.image_size
     state = _numbers(rows, s) if rows else _numbers(s)
     if batched_or_single:
@@ -96,6 +100,9 @@ def _observation(spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_s
         return one | {"description": f"{what}: uint8 [{side}, {side}, 3] (a leading N as the state has)"}
 
     def camera(name: str) -> dict:
+        if stored:
+            what = f"camera {name}: uint8 [N, {side}, {side}, 3] (the policy's image size, as the replay stores it)"
+            return _uint8(rows, side, side, 3) | {"description": what}
         any_side = (1, MAX_IMAGE_SIDE)
         one = _uint8(rows, any_side, any_side, 3) if rows else _uint8(any_side, any_side, 3)
         if batched_or_single:
@@ -118,11 +125,16 @@ def _observation(spec: PolicySpec, rows: tuple[int, int] | None, *, batched_or_s
     if not spec.cameras:
         props["images"] = {"type": "null", "description": "this policy reads no named cameras"}
     text = {"type": "string", "maxLength": MAX_PROMPT_CHARS}
+    if spec.prompt_required and stored:
+        text["maxLength"] = min(MAX_PROMPT_CHARS, PROMPT_BYTES)  # UTF-8 bytes are bounded too: see the description
     if spec.prompt_required:
         one = text | {"pattern": "\\S"}  # not blank
         prompt = {"anyOf": [one, {"type": "array", "items": one, "minItems": 1}]} if rows else one
-        props["prompt"] = prompt | {"description": "the task instruction (one, or one per row), within the model's "
-                                                   "vocabulary and token budget"}  # fmt: skip
+        what = "the task instruction (one, or one per row), within the model's vocabulary and token budget"
+        if stored:
+            what += (f", at most {PROMPT_BYTES} bytes of UTF-8; next_observation repeats observation's "
+                     "(one task per transition)")  # fmt: skip
+        props["prompt"] = prompt | {"description": what}
         props["instruction"] = {"type": "null", "description": "the older name of prompt; send prompt"}
         required.append("prompt")
     else:
@@ -196,8 +208,8 @@ def transitions_operation(spec: PolicySpec, limits: Limits) -> dict:
     rows = lambda items: _array(items, *n)  # noqa: E731
     boolean = rows({"type": "boolean"})
     props = {
-        "observation": _observation(spec, n),
-        "next_observation": _observation(spec, n),
+        "observation": _observation(spec, n, stored=True),
+        "next_observation": _observation(spec, n, stored=True),
         "action": _numbers(n, c, d) | {"description": f"executed chunks [N, {c}, {d}] in env units"},
         "rewards": _numbers(n, c) | {"description": "per-step rewards, 0 after the executed steps"},
         "done": boolean | {"description": "terminated (success or failure), not a time limit"},
@@ -236,7 +248,13 @@ def transitions_operation(spec: PolicySpec, limits: Limits) -> dict:
     }  # fmt: skip
     if spec.use_rgb:
         image = [[[0, 0, 0]] * spec.image_size] * spec.image_size
-        example["observation"]["rgb"] = example["next_observation"]["rgb"] = [image]
+        for obs in (example["observation"], example["next_observation"]):
+            if spec.cameras:
+                obs["images"] = {c: [image] for c in spec.cameras}
+            else:
+                obs["rgb"] = [image]
+    if spec.prompt_required:
+        example["observation"]["prompt"] = example["next_observation"]["prompt"] = "the task instruction"
     count = {"type": "integer", "minimum": 0}
     answer = {"type": "object", "properties": {k: count for k in ("accepted", "duplicates", "demo_accepted",
                                                                   "online_size", "demo_size")},

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from structrl.api import FLOAT32_MAX, ErrorBody
+from structrl.transitions import image_field, pack_prompts, prompt_bytes
 from structrl.wire import WireError, unpackb
 
 JSON = "application/json"
@@ -367,14 +368,19 @@ def parse_transitions(
     """Columnar chunk transitions (leading axis N) -> (replay fields, the client's ids or None,
     which rows also go to the demo buffer besides interventions).
 
-    Stored fields: obs_state, next_obs_state [S]; obs_rgb, next_obs_rgb when the policy reads
-    images; action [C, D] (env units, as executed); rewards [C]; steps (executed steps, 1..C);
-    done, truncated, intervention, has_latent (bool); latent [C, D] and latent_index (the replay
-    state, zeros when absent); policy_version (-1 when none, e.g. a human's chunk).
+    Stored fields: obs_state, next_obs_state [S]; for a policy with named cameras (a VLA) each
+    camera's frames `obs_images/<camera>`, `next_obs_images/<camera>` (uint8 [H, W, 3] at the
+    policy's image size) and the prompt (`structrl.transitions`: UTF-8 bytes, one per transition);
+    obs_rgb, next_obs_rgb when the small policy reads its image; action [C, D] (env units, as
+    executed); rewards [C]; steps (executed steps, 1..C); done, truncated, intervention,
+    has_latent (bool); latent [C, D] and latent_index (the replay state, zeros when absent);
+    policy_version (-1 when none, e.g. a human's chunk).
+
+    Both observations are validated as /act validates one (`parse_observation`: cameras, dtypes,
+    the prompt's length and vocabulary); the replay's fixed rows add that a camera's frames have
+    the policy's image size, that a prompt fits `PROMPT_BYTES` and that o_{t+C} has o_t's prompt.
     """
     check_fields(body, "", required=TRANSITION_REQUIRED, optional=TRANSITION_OPTIONAL)
-    if spec.cameras:  # the replay's rows hold state and one rgb image; named cameras are not stored yet
-        raise invalid("observation.images", "this server does not store transitions of a policy with named cameras")
     obs, _ = parse_observation(body["observation"], "observation", spec, batched=True)
     n = obs["state"].shape[0]
     if not 1 <= n <= max_rows:
@@ -382,7 +388,10 @@ def parse_transitions(
     nxt, _ = parse_observation(body["next_observation"], "next_observation", spec, rows=n, batched=True)
     c, d = spec.chunk_size, spec.action_dim
     out: dict[str, np.ndarray] = {"obs_state": obs["state"], "next_obs_state": nxt["state"]}
-    if spec.use_rgb:
+    if spec.cameras:
+        out.update(_stored_frames(obs, nxt, spec))
+        out.update(_stored_prompt(obs["prompt"], nxt["prompt"], body))
+    elif spec.use_rgb:
         out["obs_rgb"], out["next_obs_rgb"] = obs["rgb"], nxt["rgb"]
     out["action"] = array(body["action"], "action", "float", (n, c, d))
     out["rewards"] = array(body["rewards"], "rewards", "float", (n, c))
@@ -424,3 +433,36 @@ def parse_transitions(
             if not isinstance(tid, str) or not 0 < len(tid) <= MAX_ID_LEN:
                 raise invalid(f"transition_id[{i}]", f"expected a non-empty string of at most {MAX_ID_LEN} characters")
     return out, ids, demo
+
+
+def _stored_frames(obs: dict, nxt: dict, spec: PolicySpec) -> dict[str, np.ndarray]:
+    """Each camera's frames of o_t and o_{t+C} as replay fields; they must have the policy's image
+    size (a replay row has one shape per field; /act takes any size and resizes it)."""
+    out = {}
+    for where, parsed, next_obs in (("observation", obs, False), ("next_observation", nxt, True)):
+        for camera in spec.cameras:
+            frames = parsed["images"][camera]
+            if frames.shape[1:] != spec.rgb_shape:
+                want, got = [len(frames), *spec.rgb_shape], list(frames.shape)
+                raise invalid(
+                    f"{where}.images.{camera}",
+                    f"the replay stores frames at the policy's image size: expected shape {want}, got {got}",
+                )
+            out[image_field(camera, next_obs=next_obs)] = frames
+    return out
+
+
+def _stored_prompt(prompt: list[str], next_prompt: list[str], body: dict) -> dict[str, np.ndarray]:
+    """The transitions' prompts as replay fields (one per transition: o_{t+C} must repeat o_t's)."""
+
+    def at(where: str, i: int) -> str:
+        return f"{where}.prompt" if isinstance(body[where].get("prompt"), str) else f"{where}.prompt[{i}]"
+
+    for i, (p, q) in enumerate(zip(prompt, next_prompt, strict=True)):
+        if q != p:
+            raise invalid(at("next_observation", i), "must be the prompt of observation (one task per transition)")
+        try:
+            prompt_bytes(p)
+        except ValueError as e:
+            raise invalid(at("observation", i), str(e)) from None
+    return pack_prompts(prompt)

@@ -37,8 +37,11 @@ def checkpoint(tmp_path_factory) -> str:
 
 
 @contextmanager
-def served(redis_url: str, checkpoint: str):
-    app = build_app(ServeConfig(checkpoint=checkpoint, replay="vla", replay_capacity=100), redis_url=redis_url)
+def served(redis_url: str, checkpoint: str, **serve):
+    """The app of `structrl serve --checkpoint checkpoint` (replay "vla"; `serve`: other ServeConfig
+    fields) on a real uvicorn; yields its URL."""
+    cfg = ServeConfig(**{"checkpoint": checkpoint, "replay": "vla", "replay_capacity": 100, **serve})
+    app = build_app(cfg, redis_url=redis_url)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", access_log=False))
     thread = threading.Thread(target=server.run, daemon=True)
@@ -231,3 +234,146 @@ def test_openpi_websocket_frames_carry_the_two_cameras_and_the_prompt(checkpoint
                 ws.infer({**frame, key: value})
         with pytest.raises(RuntimeError, match="prompt"):
             ws.infer({k: v for k, v in frame.items() if k != "prompt"})
+
+
+# ---------------------------------------------------------------------------- /transitions
+def _transitions(rng, n: int) -> dict:
+    """A /transitions body of n chunks with both cameras' frames of o_t and o_{t+C} and a prompt."""
+    obs, nxt = _observation(rng, n), _observation(rng, n)
+    return {"observation": obs, "next_observation": nxt, "action": rng.normal(size=(n, C, D)).astype(np.float32),
+            "rewards": rng.random((n, C)).astype(np.float32), "done": np.arange(n) == 0,
+            "latent": rng.normal(size=(n, C, D)).astype(np.float32), "latent_index": np.zeros(n, np.int64),
+            "intervention": np.arange(n) == 1, "policy_version": np.zeros(n, np.int64),
+            "transition_id": [f"vla/{i}" for i in range(n)]}  # fmt: skip
+
+
+def _post_transitions(url: str, body: dict, *, kind: str = "msgpack") -> httpx.Response:
+    if kind == "json":
+        return httpx.post(f"{url}/transitions", content=json.dumps(jsonable(body)),
+                          headers={"Content-Type": "application/json"}, timeout=30)  # fmt: skip
+    return httpx.post(f"{url}/transitions", content=packb(body), headers={"Content-Type": "application/msgpack"},
+                      timeout=30)  # fmt: skip
+
+
+def test_transitions_with_images_and_a_prompt_are_stored_as_sent(checkpoint, redis_url, redis_client):
+    from services.store import ReplayBuffer
+    from structrl.transitions import image_field, unpack_prompts
+
+    rng = np.random.default_rng(5)
+    body = _transitions(rng, 3)
+    body["observation"]["prompt"] = body["next_observation"]["prompt"] = [PROMPT, TASK_INSTRUCTIONS["PickCube-v1"],
+                                                                         PROMPT]  # fmt: skip
+    single = _transitions(rng, 2)  # one prompt for the batch, as JSON lists
+    single["transition_id"] = ["vla/a", "vla/b"]
+    with served(redis_url, checkpoint) as url:
+        r = _post_transitions(url, body)
+        assert r.status_code == 200, r.text
+        assert unpackb(r.content) == {"accepted": 3, "duplicates": 0, "demo_accepted": 1, "online_size": 3,
+                                           "demo_size": 1}  # fmt: skip
+        r = _post_transitions(url, single, kind="json")
+        assert r.status_code == 200 and r.json()["accepted"] == 2, r.text
+        # the OpenAPI body describes what was taken: both cameras at the policy's image size, the prompt
+        doc = httpx.get(f"{url}/openapi.json").json()["paths"]["/transitions"]["post"]["requestBody"]["content"]
+        schema = doc["application/json"]["schema"]
+        jsonschema.validate(jsonable(single), schema)
+        camera = schema["properties"]["observation"]["properties"]["images"]["properties"]["base"]
+        assert "[N, 64, 64, 3]" in camera["description"]
+        wide = _camera(OBS, "base", np.zeros((2, 48, 80, 3), np.uint8))(single)
+        with pytest.raises(jsonschema.ValidationError):
+            jsonschema.validate(jsonable(wide), schema)
+        assert unpackb(_post_transitions(url, body).content)["duplicates"] == 3  # idempotent per id
+    rows = ReplayBuffer(redis_client, "vla-online", capacity=100).rows(range(5))
+    assert rows["obs_state"].shape == (5, S) and rows["action"].shape == (5, C, D)
+    sent = [(body, i) for i in range(3)] + [(single, i) for i in range(2)]
+    for k, (b, i) in enumerate(sent):
+        for camera in CAMERAS:  # PNG: the frames exactly
+            np.testing.assert_array_equal(rows[image_field(camera)][k], b["observation"]["images"][camera][i])
+            np.testing.assert_array_equal(rows[image_field(camera, next_obs=True)][k],
+                                          b["next_observation"]["images"][camera][i])  # fmt: skip
+        np.testing.assert_array_equal(rows["next_obs_state"][k], b["next_observation"]["state"][i])
+        np.testing.assert_allclose(rows["latent"][k], b["latent"][i])
+    prompts = unpack_prompts(rows["prompt"], rows["prompt_len"])
+    assert prompts == [PROMPT, TASK_INSTRUCTIONS["PickCube-v1"], PROMPT, PROMPT, PROMPT]
+    demo = ReplayBuffer(redis_client, "vla-demo", capacity=100).rows([0])
+    np.testing.assert_array_equal(demo[image_field("hand")][0], body["observation"]["images"]["hand"][1])
+    assert unpack_prompts(demo["prompt"], demo["prompt_len"]) == [TASK_INSTRUCTIONS["PickCube-v1"]]
+
+
+OBS, NEXT = "observation", "next_observation"
+
+
+def _camera(where: str, camera: str, frames):
+    """A change of a /transitions body: `where`'s frames of `camera` replaced (None: removed)."""
+
+    def change(body: dict) -> dict:
+        images = {c: x for c, x in body[where]["images"].items() if c != camera}
+        if frames is not None:
+            images[camera] = frames(body) if callable(frames) else frames
+        return {**body, where: {**body[where], "images": images}}
+
+    return change
+
+
+def _field(where: str, name: str, value):
+    """A change of a /transitions body: `where`'s field `name` set to `value` (None: removed)."""
+
+    def change(body: dict) -> dict:
+        obs = {k: v for k, v in body[where].items() if k != name}
+        if value is not None:
+            obs[name] = value(body) if callable(value) else value
+        return {**body, where: obs}
+
+    return change
+
+
+PICK = TASK_INSTRUCTIONS["PickCube-v1"]
+TRANSITIONS_BAD = [
+    ("image shape", _camera(OBS, "base", np.zeros((2, SIDE, SIDE), np.uint8)), "observation.images.base"),
+    ("image dtype", _camera(NEXT, "hand", np.zeros((2, SIDE, SIDE, 3), np.float32)), "next_observation.images.hand"),
+    ("image rows", _camera(OBS, "hand", lambda b: b[OBS]["images"]["hand"][:1]), "observation.images.hand"),
+    ("image not at the policy's size", _camera(OBS, "base", np.zeros((2, 48, 80, 3), np.uint8)),
+     "observation.images.base"),
+    ("next image not at the policy's size", _camera(NEXT, "hand", np.zeros((2, 2 * SIDE, 2 * SIDE, 3), np.uint8)),
+     "next_observation.images.hand"),
+    ("missing camera", _camera(OBS, "hand", None), "observation.images.hand"),
+    ("unknown camera", _camera(NEXT, "left", lambda b: b[NEXT]["images"]["base"]), "next_observation.images.left"),
+    ("no images", _field(NEXT, "images", None), "next_observation.images"),
+    ("rgb instead of images", lambda b: _field(OBS, "rgb", b[OBS]["images"]["base"])(_field(OBS, "images", None)(b)),
+     "observation.rgb"),
+    ("missing prompt", _field(OBS, "prompt", None), "observation.prompt"),
+    ("missing next prompt", _field(NEXT, "prompt", None), "next_observation.prompt"),
+    ("empty prompt", _field(OBS, "prompt", " "), "observation.prompt"),
+    ("over-long prompt", _field(OBS, "prompt", " ".join([PROMPT] * 3)), "observation.prompt"),
+    ("over-long text", _field(OBS, "prompt", "push " * 500), "observation.prompt"),
+    ("word outside the vocabulary", _field(NEXT, "prompt", "push the banana"), "next_observation.prompt"),
+    ("a row's word outside the vocabulary", _field(OBS, "prompt", [PROMPT, "push the banana"]),
+     "observation.prompt[1]"),
+    ("prompts for other rows", _field(OBS, "prompt", [PROMPT] * 3), "observation.prompt"),
+    ("another task's prompt next", _field(NEXT, "prompt", PICK), "next_observation.prompt"),
+    ("a row's other prompt next", _field(NEXT, "prompt", [PROMPT, PICK]), "next_observation.prompt[1]"),
+]  # fmt: skip
+
+
+def test_every_bad_transition_image_or_prompt_is_a_4xx_naming_the_field_and_writes_nothing(
+    checkpoint, redis_url, redis_client
+):
+    from services.store import ReplayBuffer
+
+    body = _transitions(np.random.default_rng(6), 2)
+    online = ReplayBuffer(redis_client, "vla-online", capacity=100)
+    demo = ReplayBuffer(redis_client, "vla-demo", capacity=100)
+    with served(redis_url, checkpoint) as url:
+        for what, mutate, field in TRANSITIONS_BAD:
+            r = _post_transitions(url, mutate(body))
+            assert 400 <= r.status_code < 500, (what, r.status_code, r.text)
+            err = ErrorBody.from_payload(unpackb(r.content) if r.content[:1] != b"{" else r.json())
+            assert err.field == field and err.detail.startswith(field), (what, err)
+        # JSON lists: frames of non-integral numbers
+        r = _post_transitions(url, _camera(NEXT, "base", np.full((2, SIDE, SIDE, 3), 0.5))(body), kind="json")
+        assert r.status_code == 422 and r.json()["field"] == "next_observation.images.base", r.text
+        assert online.inserts() == demo.inserts() == 0 and not redis_client.keys("structrl:replay:*")
+        wide = _camera(OBS, "base", np.zeros((2, 48, 80, 3), np.uint8))(body)
+        r = _post_transitions(url, wide, kind="json")
+        assert "image size: expected shape [2, 64, 64, 3], got [2, 48, 80, 3]" in r.json()["detail"]
+        assert _post_transitions(url, body).status_code == 200  # and the server still takes good ones
+    assert online.inserts() == 2
