@@ -8,9 +8,11 @@ frozen part from the checkpoint it started from, hashes it once, and takes the v
 the two hashes agree (`merge`); another base is refused, naming both hashes. An agent without
 frozen parameters (the small decoder) has no base: its versions carry every tensor, as before.
 
-At openpi's sizes the frozen part is PaliGemma (SigLIP So400m + Gemma 2B, 2.92 G parameters,
-11.7 GB in float32) and the trainable share of pi0 the 300M expert with its projections
-(1.2 GB), so a version carries a tenth of the bytes (`bench/version_bytes.py`).
+Bytes per version in float32 (`bench/version_bytes.py`): at openpi's sizes the frozen part is
+PaliGemma (SigLIP So400m + Gemma 2B, 2.92 G parameters, 11.69 GB), and a pi0 version carries
+1.26 GB instead of 12.95 GB (pi0.5, whose expert norms are adaRMS maps: 1.72 GB of 13.42 GB);
+pi0-tiny's carries 411,932 bytes instead of 846,052. The reader's hash of its frozen part is
+computed once per process (sha256: about 17 s for 11.69 GB at the 0.7 GB/s of a shared 2-core VM).
 """
 
 from __future__ import annotations

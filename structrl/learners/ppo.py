@@ -13,11 +13,22 @@ camera and the prompt (`SegmentBatch.observation`), so the log-prob replay and t
 read the prefix the policy acted on. The optimiser holds the trainable parameters only: with a
 VLA's frozen VLM (its default) the gradients reach the action expert and the projections around
 it, and the prefix is computed without a graph.
+
+Prefix cache: with the VLM frozen (`model.context_frozen`) the prefix of a stored observation
+(SigLIP and the VLM's KV cache, `model.encode_prefix`) is the same in every epoch, so the values
+pass that GAE needs keeps each chunk row's prefix, and every minibatch of every epoch reads its
+rows from there, completed by the trainable part (`model.finish_context`: pi0's value features
+through the current expert). Each row is encoded once per update instead of once per epoch; the
+numbers are today's up to float rounding (the prefix is computed in batches of `value_batch`
+rows instead of the minibatch's). The cache holds `model.prefix_bytes_per_row()` per row (30.1 MB
+for openpi's pi0 with three 224 px cameras in float32, 35.7 MB for pi0.5; half with bf16), so
+an update whose rows need more than `PPOConfig.prefix_cache_bytes` encodes each minibatch again.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -61,6 +72,10 @@ class PPOConfig:
     # rows per no-grad value forward (GAE's values): a VLA's prefix cache per row is large, so
     # lower it for a big model; it changes no result beyond float rounding
     value_batch: int = 1024
+    # the frozen-VLM prefix cache of one update at most (bytes on the learner's device; 0: none):
+    # 4 GiB holds about 140 rows of openpi's pi0 in float32 (30.1 MB each), 285 with bf16; past it
+    # every minibatch encodes its prefix again
+    prefix_cache_bytes: int = 4 << 30
 
     def __post_init__(self) -> None:
         for name in ("actor_lr", "value_lr", "noise_lr"):
@@ -68,6 +83,8 @@ class PPOConfig:
                 raise ValueError(f"PPOConfig.{name} must be >= 0")
         if self.epochs < 1 or self.minibatch < 1 or self.value_batch < 1:
             raise ValueError("PPOConfig.epochs, minibatch and value_batch must be >= 1")
+        if self.prefix_cache_bytes < 0:
+            raise ValueError("PPOConfig.prefix_cache_bytes must be >= 0")
 
 
 class PPOLearner:
@@ -99,16 +116,40 @@ class PPOLearner:
     def _values(self, obs: Observation | torch.Tensor) -> torch.Tensor:
         """V(o) [B] in return units, on the learner's device, in forwards of `value_batch` rows
         (a tensor is a batch of states)."""
+        return self._values_and_prefixes(obs)[0]
+
+    def _values_and_prefixes(
+        self, obs: Observation | torch.Tensor, *, keep: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, Any]:
+        """(`_values(obs)`, the prefix cache: `encode_prefix` of the rows where `keep` [B] is True,
+        in order; None without `keep`)."""
         obs = Observation(state=obs) if isinstance(obs, torch.Tensor) else obs
+        model = self.agent.model
         shift, scale = self._scale()
         rows, step = obs.batch_size, self.config.value_batch
-        parts = []
+        parts, cache, filled = [], None, 0
         with torch.no_grad():
             for start in range(0, rows, step):
-                ctx = self.agent.model.encode(obs.rows(slice(start, start + step)).to(self.device))
-                parts.append(self.agent.value(self.agent.model.pooled(ctx)))
+                part = obs.rows(slice(start, start + step)).to(self.device)
+                if keep is None:
+                    ctx = model.encode(part)
+                else:
+                    prefix = model.encode_prefix(part)
+                    ctx = model.finish_context(prefix)
+                    kept = prefix[keep[start : start + step].to(self.device)]
+                    if cache is None:  # filled in place: no second copy of the cache while it is built
+                        cache = kept.new_rows(int(keep.sum()))
+                    cache[filled : filled + kept.shape[0]] = kept
+                    filled += kept.shape[0]
+                parts.append(self.agent.value(model.pooled(ctx)))
         values = torch.cat(parts) if parts else torch.zeros(0, device=self.device)
-        return values * scale + shift
+        return values * scale + shift, cache
+
+    def _cache_rows(self, rows: int) -> bool:
+        """Whether this update keeps the prefixes of its `rows` chunk rows (see the module docstring)."""
+        model = self.agent.model
+        per_row = model.prefix_bytes_per_row() if model.context_frozen else None
+        return per_row is not None and rows * per_row <= self.config.prefix_cache_bytes
 
     def _clip_gradients(self) -> dict[str, torch.Tensor]:
         """Clip each parameter group's gradient on its own: one global norm lets the critic's
@@ -125,11 +166,16 @@ class PPOLearner:
         n, t1, _ = batch.obs.shape  # [N, T+1, S]
         t_len = t1 - 1
         every = torch.arange(n * t1)
-        values = self._values(batch.observation(every // t1, every % t1)).view(n, t1).cpu()
+        model = self.agent.model
+        # the prefix cache keeps rows n*(T+1) + t for t < T: chunk row n*T + t, in order
+        keep = every % t1 < t_len if self._cache_rows(n * t_len) else None
+        values, cache = self._values_and_prefixes(batch.observation(every // t1, every % t1), keep=keep)
+        values = values.view(n, t1).cpu()
         # only a truncated episode bootstraps from its final observation (gae)
         truncated = batch.truncated.flatten().nonzero().flatten()
         final_values = torch.zeros(n * t_len)
         final_values[truncated] = self._values(batch.final_observation(truncated)).cpu()
+        encoded = n * t1 + len(truncated)  # observation rows through the prefix in this update
         final_values = final_values.view(n, t_len)
         rewards = batch.reward
         adv, ret = gae(
@@ -153,9 +199,13 @@ class PPOLearner:
             for start in range(0, total, cfg.minibatch):
                 rows = perm[start : start + cfg.minibatch]  # chunk n*T + t: segment n, chunk start t
                 idx = rows.to(self.device)
-                ctx = self.agent.model.encode(batch.observation(rows // t_len, rows % t_len).to(self.device))
-                ev = self.agent.scheme.evaluate(self.agent.model, ctx, sampled.index(idx))
-                v = self.agent.value(self.agent.model.pooled(ctx))
+                if cache is None:
+                    ctx = model.encode(batch.observation(rows // t_len, rows % t_len).to(self.device))
+                    encoded += len(rows)
+                else:
+                    ctx = model.finish_context(cache[idx])
+                ev = self.agent.scheme.evaluate(model, ctx, sampled.index(idx))
+                v = self.agent.value(model.pooled(ctx))
                 out = ppo_loss(ev.log_prob, sampled.log_prob[idx], flat_adv[idx], v, old_values[idx], flat_ret[idx],
                                self.loss_config, entropy=ev.entropy)  # fmt: skip
                 loss = out["loss"] if actor_on else self.loss_config.value_coef * out["loss_value"]
@@ -183,7 +233,8 @@ class PPOLearner:
         stats.update(
             minibatches=count, transitions=total, actor_updated=float(actor_on), early_stop=float(stop),
             advantage_mean=float(adv.mean()), return_mean=float(ret.mean()), reward_mean=float(rewards.mean()),
-            value_mean=float(values.mean()), return_scale=scale,
+            value_mean=float(values.mean()), return_scale=scale, prefix_cached=float(cache is not None),
+            prefix_rows_encoded=encoded,
         )  # fmt: skip
         stats.update(self.sigma_by_group(sampled))
         groups = self.agent.model.action_groups

@@ -131,3 +131,17 @@ class FlowModel(nn.Module, abc.ABC):
         context encoded without gradients serves a training step too (a VLA with a frozen VLM).
         False by default: the small decoder's encoder trains."""
         return False
+
+    def encode_prefix(self, obs: Observation) -> Context:
+        """The part of `encode` that, with `context_frozen`, reads frozen weights only (a VLA's VLM
+        prefix): a learner may compute it once per batch and complete it with `finish_context`
+        at every step (`encode(obs)` is `finish_context(encode_prefix(obs))`). Default: all of it."""
+        return self.encode(obs)
+
+    def finish_context(self, ctx: Context) -> Context:
+        """`encode_prefix`'s context completed by the trainable weights (default: as it is)."""
+        return ctx
+
+    def prefix_bytes_per_row(self) -> int | None:
+        """Bytes of one row of `encode_prefix`'s context, from the shapes (None: not computed)."""
+        return None

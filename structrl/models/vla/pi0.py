@@ -33,6 +33,7 @@ these families without loading it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -90,6 +91,26 @@ class PrefixContext:
 
     def __getitem__(self, rows) -> PrefixContext:
         return self.map(lambda x: x[rows])
+
+    def _tensors(self) -> list[torch.Tensor]:
+        state = [] if self.state is None else [self.state]
+        return [*self.keys, *self.values, self.pad, *state, self.features, self.prefix_features]
+
+    def __setitem__(self, rows, other: PrefixContext) -> None:
+        """Write `other`'s rows into rows `rows` of every tensor (to fill a cache made by `new_rows`)."""
+        mine, theirs = self._tensors(), other._tensors()
+        if len(mine) != len(theirs):
+            raise ValueError("a prefix context takes rows of a context of the same layout")
+        for dst, src in zip(mine, theirs, strict=True):
+            dst[rows] = src
+
+    def new_rows(self, rows: int) -> PrefixContext:
+        """An uninitialised context of `rows` rows, each tensor shaped and typed like this one's."""
+        return self.map(lambda x: x.new_empty((rows, *x.shape[1:])))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(x.nbytes for x in self._tensors())
 
     def repeat_interleave(self, repeats: int, dim: int = 0) -> PrefixContext:
         if dim != 0:
@@ -300,17 +321,44 @@ class Pi0Flow(FlowModel):
 
     # ------------------------------------------------------------------ the contract
     def encode(self, obs: Observation) -> PrefixContext:
+        return self.finish_context(self.encode_prefix(obs))
+
+    def encode_prefix(self, obs: Observation) -> PrefixContext:
+        """The VLM's part of `encode`: the prefix KV cache, the mask, pi0's padded state and the
+        pooled prefix; pi0's `features`, which the action expert computes, are left [B, 0] for
+        `finish_context`. With `context_frozen` it reads frozen weights only."""
         with self._autocast():
             embeds, pad, state = self.embed_prefix(obs)
             hidden, keys, values = prefix_forward(self.paligemma.language_model, embeds, pad,
                                                   gradient_checkpointing=self._checkpointing)  # fmt: skip
             real = pad[..., None].to(hidden.dtype)
             pooled_prefix = ((hidden * real).sum(1) / real.sum(1).clamp_min(1.0)).float()
-            ctx = PrefixContext(keys=keys, values=values, pad=pad, state=None if self.PI05 else state,
-                                features=pooled_prefix, prefix_features=pooled_prefix)  # fmt: skip
-            if not self.PI05:
-                ctx.features = self._suffix(self._state_token(state), ctx, None)[:, 0].float()
-        return ctx
+        features = pooled_prefix if self.PI05 else pooled_prefix.new_zeros(pooled_prefix.shape[0], 0)
+        return PrefixContext(keys=keys, values=values, pad=pad, state=None if self.PI05 else state,
+                             features=features, prefix_features=pooled_prefix)  # fmt: skip
+
+    def finish_context(self, ctx: PrefixContext) -> PrefixContext:
+        """`encode_prefix`'s context completed by the action expert: pi0's value features, the
+        expert's output at the state token (pi0.5's context is complete already)."""
+        if self.PI05:
+            return ctx
+        with self._autocast():
+            features = self._suffix(self._state_token(ctx.state), ctx, None)[:, 0].float()
+        return dataclasses.replace(ctx, features=features)
+
+    def prefix_bytes_per_row(self) -> int:
+        """Bytes of one row of `encode_prefix`'s context, from the shapes: keys and values,
+        2 x depth x kv_heads x P x head_dim elements (float32; bf16 under `autocast_bf16` or with
+        bf16 weights), the mask (P bools), the pooled prefix (vlm.width float32) and pi0's padded
+        state (max_state_dim float32) or pi0.5's features (vlm.width float32). At openpi's sizes
+        with three 224 px cameras (P = 3 x 256 image tokens + the prompt budget): pi0 (P = 816)
+        30,090,160 bytes in float32 (15,049,648 in bf16), pi0.5 (P = 968) 35,701,704 (17,859,528);
+        the tiny presets with two 64 px cameras: pi0-tiny 12,720, pi05-tiny 25,184."""
+        c, v = self.config, self.config.vlm
+        bf16 = c.autocast_bf16 or self.paligemma.language_model.embed_tokens.weight.dtype == torch.bfloat16
+        p = c.prefix_len
+        cache = 2 * v.depth * v.kv_heads * p * v.head_dim * (2 if bf16 else 4)
+        return cache + p + 4 * v.width + 4 * (v.width if self.PI05 else c.max_state_dim)
 
     def velocity(self, x_t: torch.Tensor, t: torch.Tensor, ctx: PrefixContext) -> tuple[torch.Tensor, torch.Tensor]:
         b, c, d = x_t.shape
