@@ -50,6 +50,7 @@ from structrl.checkpoint import load_checkpoint
 from structrl.data.demos import DemoConfig, generate_demos
 from structrl.envs.maniskill import TASK_HORIZONS
 from structrl.evaluation import evaluate
+from structrl.exploration import METHODS
 from structrl.policy import FlowPolicy
 from structrl.sft import ModelSize, SFTConfig, train_sft
 from structrl.stats import binomial_se
@@ -160,15 +161,45 @@ class EvalConfig:
     max_episode_steps: int | None = None
     denoise_steps: int | None = None  # override the checkpoint's T (the ODE is valid at any T)
     execute_steps: int | None = None  # receding horizon: run only the first k actions of each chunk
+    explore: str | None = None
+    """evaluate the exploring policy of this method (the actions rollout workers execute, noise
+    included) instead of the deterministic one: what the noise costs before RL"""
+    sigma: float | None = None  # --explore's base noise level (default: the method preset's)
     device: str = "cpu"
 
     def __post_init__(self) -> None:
         if self.execute_steps is not None and self.execute_steps < 1:
             raise ValueError(f"--execute-steps must be >= 1, got {self.execute_steps}")
+        if self.explore is not None and self.explore not in METHODS:
+            raise ValueError(f"--explore: unknown method {self.explore!r}; known: {', '.join(METHODS)}")
+        if self.sigma is not None and self.explore is None:
+            raise ValueError("--sigma is the base noise level of --explore METHOD; name the method")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError(f"--sigma must be > 0, got {self.sigma}")
+
+
+def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
+    """The ActFn `structrl eval` runs: the deterministic policy, or with --explore the agent of that
+    method (a checkpoint that saved the same method's exploration keeps its noise head)."""
+    k = cfg.execute_steps
+    if cfg.explore is None:
+        return lambda obs, gen: policy.act(obs, generator=gen)[:, :k]
+    from services.presets import method
+    from structrl.agent import Agent, ExplorationSpec
+
+    saved = ckpt.extra.get("exploration")
+    saved = ExplorationSpec.from_dict(saved) if saved else None
+    exploration = method(cfg.explore, cfg.sigma)
+    if saved is not None and saved.method == cfg.explore and cfg.sigma is None:
+        exploration = saved  # the trained run's own scales and noise head
+    if cfg.denoise_steps is not None:
+        exploration = dataclasses.replace(exploration, denoise_steps=cfg.denoise_steps)
+    agent = Agent.from_checkpoint(ckpt, exploration).to(cfg.device)
+    return lambda obs, gen: agent.act(obs, generator=gen)[0][:, :k]
 
 
 def run_eval(cfg: Flags[EvalConfig]) -> dict:
-    """Evaluate a checkpoint's deterministic policy on N fixed seeds."""
+    """Evaluate a checkpoint's deterministic policy (or, with --explore, its exploring one) on N fixed seeds."""
     ckpt = load_checkpoint(cfg.checkpoint)
     if cfg.task is not None:
         ckpt = ckpt.for_task(cfg.task)
@@ -187,10 +218,10 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
         bar.update(1)
         bar.set_postfix(success=f"{wins / bar.n:.2f}")
 
+    act = eval_act(cfg, ckpt, policy)
     try:
-        k = cfg.execute_steps
         report = evaluate(
-            lambda obs, gen: policy.act(obs, generator=gen)[:, :k],
+            act,
             spec,
             [cfg.seed + i for i in range(cfg.episodes)],
             video_dir=out.parent / "videos",
@@ -202,6 +233,7 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
     result = report.to_dict()
     result["checkpoint"] = str(ckpt.path)
     result["execute_steps"] = cfg.execute_steps
+    result["explore"] = None if cfg.explore is None else {"method": cfg.explore, "sigma": cfg.sigma}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(

@@ -127,3 +127,35 @@ def test_cli_bad_input_is_named_before_work_starts(args, message, tmp_path):
     r = _cli(*args, check=False)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr
+
+
+@pytest.mark.parametrize(("method", "rho_pos"), [("gaussian", 0.0), ("structrl", 0.8)])
+def test_eval_explore_runs_the_exploring_policy_with_its_noise(tiny_checkpoint, method, rho_pos):
+    """`eval --explore M --sigma S` acts as the rollout workers do: the noise-free chunk plus the
+    method's noise, at scale S (identity statistics: env units are the policy's), AR(1) along the
+    chunk for structrl; without --explore it is the deterministic policy."""
+    import torch
+
+    from services.cli import EvalConfig, eval_act
+    from services.presets import method as preset
+    from structrl.agent import Agent
+    from structrl.checkpoint import load_checkpoint
+    from structrl.policy import FlowPolicy
+
+    path = tiny_checkpoint("PushCube-v1", state_dim=9, chunk_size=5)
+    ckpt = load_checkpoint(path)
+    policy = FlowPolicy.from_checkpoint(ckpt)
+    obs = {"state": np.random.default_rng(0).normal(size=(4000, 9)).astype(np.float32)}
+    sigma = 0.3
+    det = eval_act(EvalConfig(checkpoint=path), ckpt, policy)(obs, torch.Generator().manual_seed(1))
+    assert np.array_equal(det, policy.act(obs, generator=torch.Generator().manual_seed(1)))
+    noisy = eval_act(EvalConfig(checkpoint=path, explore=method, sigma=sigma), ckpt, policy)
+    executed = noisy(obs, torch.Generator().manual_seed(1))
+    _, sampled = Agent.from_checkpoint(ckpt, preset(method, sigma)).act(obs, generator=torch.Generator().manual_seed(1))
+    noise = executed - sampled.clean.numpy()  # the executed chunk less its own noise-free chunk
+    assert abs(noise.std() / sigma - 1) < 0.03 and abs(noise.mean()) < 0.01
+    pos = noise[..., :3]
+    lag1 = (pos[:, 1:] * pos[:, :-1]).mean() / (pos**2).mean()
+    assert abs(lag1 - rho_pos) < 0.05
+    with pytest.raises(ValueError, match="--sigma is the base noise level of --explore"):
+        EvalConfig(checkpoint=path, sigma=0.1)
