@@ -189,7 +189,7 @@ def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
 
     saved = ckpt.extra.get("exploration")
     saved = ExplorationSpec.from_dict(saved) if saved else None
-    exploration = method(cfg.explore, cfg.sigma)
+    exploration = method(cfg.explore, cfg.sigma, stats=ckpt.stats)
     if saved is not None and saved.method == cfg.explore and cfg.sigma is None:
         exploration = saved  # the trained run's own scales and noise head
     if cfg.denoise_steps is not None:

@@ -185,7 +185,8 @@ class Trainer:
         # evaluation keeps the task's own episode end and reports success
         self.train_env = replace(self.env, ignore_terminations="dense" in (self.env.reward_mode or ""))
         self.segment_chunks = cfg.segment_chunks or preset.segment_chunks
-        self.exploration = method(cfg.method, cfg.sigma, consistency=cfg.consistency, denoise_steps=cfg.denoise_steps)
+        self.exploration = method(cfg.method, cfg.sigma, stats=ckpt.stats, consistency=cfg.consistency,
+                                  denoise_steps=cfg.denoise_steps)  # fmt: skip
         self.run_id = cfg.run_id or f"{cfg.method}-{self.task}-s{cfg.seed}"
         self._weights: WeightStore | None = None  # for pinning queued evaluations (made on first use)
         self._evaluated: set[int] = set()  # versions queued for evaluation by this run

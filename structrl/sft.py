@@ -93,7 +93,9 @@ class SFTConfig:
     checkpoint_every: int = 1000
     seed: int = 0
     max_demos: int | None = None  # use only the first N demos (few-shot)
-    action_norm: str = "none"  # "none": controller units in [-1, 1]; "zscore": demo mean/std
+    action_norm: str = "zscore"
+    """zscore: the demos' per-dimension mean / std (a noise scale is then in units of each
+    dimension's demo spread, as in the paper's normalised action spaces); none: controller units"""
     obs_noise: float = 0.0  # std of Gaussian noise on the normalised state per training sample (padded dims too)
     resume: bool = True
 

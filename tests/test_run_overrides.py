@@ -46,3 +46,23 @@ def test_bad_overrides_are_refused_naming_them(tiny_checkpoint):
     with pytest.raises(ValueError, match="denoise_steps must be >= 1"):
         TrainConfig(checkpoint=ckpt, denoise_steps=0)
     assert dataclasses.replace(TrainConfig(checkpoint=ckpt), consistency="2ndlast_last").consistency == "2ndlast_last"
+
+
+def test_the_default_sigma_follows_the_checkpoints_action_space(tiny_checkpoint):
+    """No --sigma: 0.2 in units of the demos' spread when actions are z-scored, 0.05 in controller
+    units (identity statistics), and the run's Trainer resolves it from its checkpoint."""
+    import numpy as np
+
+    from services.presets import SIGMA_CONTROLLER_UNITS, SIGMA_NORMALISED
+    from services.train import Trainer
+    from structrl.data.normalize import NormStats
+
+    zscored = NormStats(np.zeros(25), np.ones(25), np.full(7, 0.1), np.full(7, 0.05))
+    units = NormStats(np.zeros(25), np.ones(25), np.zeros(7), np.ones(7))
+    assert zscored.actions_normalised and not units.actions_normalised
+    assert (SIGMA_NORMALISED, SIGMA_CONTROLLER_UNITS) == (0.2, 0.05)
+    assert method("structrl", stats=zscored).sigma == 0.2 and method("structrl", stats=units).sigma == 0.05
+    assert method("gaussian").sigma == 0.05 and method("gaussian", 0.3, stats=zscored).sigma == 0.3
+    for stats, sigma in ((zscored, 0.2), (None, 0.05)):
+        ckpt = tiny_checkpoint("PushCube-v1", state_dim=25, stats=stats, name=f"sigma{sigma}")
+        assert Trainer(TrainConfig(checkpoint=ckpt, method="structrl")).exploration.sigma == sigma

@@ -42,8 +42,8 @@ def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
     from structrl.frozen_base import FROZEN_BASE, FrozenBase
 
     if cfg.checkpoint is not None:
-        exploration = method(cfg.method, cfg.sigma) if cfg.method else None
         ckpt = load_checkpoint(cfg.checkpoint)
+        exploration = method(cfg.method, cfg.sigma, stats=ckpt.stats) if cfg.method else None
         return Agent.from_checkpoint(ckpt if cfg.task is None else ckpt.for_task(cfg.task), exploration), 0
     assert store is not None
     deadline = time.monotonic() + cfg.wait_for_weights_s

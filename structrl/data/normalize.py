@@ -57,6 +57,12 @@ class NormStats:
         raise ValueError(f"action normalisation must be 'none' or 'zscore', got {mode!r}")
 
     @property
+    def actions_normalised(self) -> bool:
+        """Whether the policy's actions are z-scored (anything but the identity statistics of
+        controller units): a noise scale is then in units of each dimension's demo spread."""
+        return bool((self.act_mean != 0).any() or (self.act_std != 1).any())
+
+    @property
     def obs_dim(self) -> int:
         return self.obs_mean.shape[0]
 
