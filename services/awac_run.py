@@ -44,6 +44,7 @@ class AWACOptions:
     utd: float = AWACLearnerConfig.utd  # critic updates per online transition ingested
     batch_size: int = AWACLearnerConfig.batch_size
     critic_warmup: int = AWACLearnerConfig.critic_warmup  # critic updates before the first actor update
+    min_transitions: int = AWACLearnerConfig.min_transitions  # transitions stored before the first update
     publish_every: int = AWACLearnerConfig.publish_every  # actor updates between published weight versions
     checkpoint_every: int = AWACLearnerConfig.checkpoint_every  # critic updates between checkpoints
     keep_versions: int | None = AWACLearnerConfig.keep_versions  # weight versions kept in Redis; None: every one
@@ -138,9 +139,9 @@ def _start(cmd: AWACRunConfig) -> AWACService:
     cfg = AWACLearnerConfig(
         checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), exploration=ExplorationSpec(cmd.method, cmd.sigma),
         awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr),
-        batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, publish_every=cmd.publish_every,
-        checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions, device=cmd.device, seed=cmd.seed,
-        metrics_port=cmd.metrics_port, prefetch=cmd.prefetch,
+        batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, min_transitions=cmd.min_transitions,
+        publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
+        device=cmd.device, seed=cmd.seed, metrics_port=cmd.metrics_port, prefetch=cmd.prefetch,
     )  # fmt: skip
     # every Redis operation of the service rides out an outage on its own (RedisRetry)
     service = AWACService(

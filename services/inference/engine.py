@@ -17,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
@@ -47,8 +47,15 @@ class WeightMismatchError(ValueError):
 
 
 def _architecture(config: dict) -> tuple:
-    """(model family, model config, policy config) of an agent config (`Agent.config_dict`)."""
-    return config.get("family", DEFAULT_FAMILY), config.get("model"), config.get("policy")
+    """(model family, model config, policy config but its Euler steps) of an agent config
+    (`Agent.config_dict`): what a weight version must share with the served policy. The number of
+    denoising steps is how a version decodes, not what its tensors are: AWAC's versions of a
+    checkpoint decode with T = 1, and a server started from that checkpoint (the frozen base of a
+    VLA's versions) serves them."""
+    policy = config.get("policy")
+    if isinstance(policy, dict):
+        policy = {k: v for k, v in policy.items() if k != "denoise_steps"}
+    return config.get("family", DEFAULT_FAMILY), config.get("model"), policy
 
 
 def policy_spec(agent: Agent) -> PolicySpec:
@@ -158,14 +165,17 @@ class PolicyEngine:
             or (
                 config.get("stats") != spare.stats.to_dict()  # normalisation is config, not tensors
             )
+            or config.get("policy") != asdict(spare.policy)  # and so are the denoising steps
         ):
             spare = Agent.from_config(config).to(self.device).eval()
         # the active agent keeps serving meanwhile; a version over a frozen base takes that part
         # from it (the checkpoint the server started from), after checking its identity
         spare.load_versioned(tensors, config, base=self._active, source=f"version {version}")
+        spec = policy_spec(spare)  # the same shapes; the denoising steps may differ
         with self._lock:
             self._spare, self._active = self._active, spare
             self._config = config
+            self.spec = spec
             self.version = version
             self._served[version] = None
             while len(self._served) > self._keep:
