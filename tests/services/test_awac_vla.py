@@ -1,4 +1,4 @@
-"""AWAC with a tiny pi0 end to end on real parts: `structrl serve` (a real uvicorn, following the
+"""AWAC with a tiny pi0 / pi0.5 end to end on real parts: `structrl serve` (a real uvicorn, following the
 run's weights) and `structrl awac` (`services.cli.main`) on one real Redis, a robot stand-in
 acting through `PolicyClient` with two cameras and a prompt and posting its chunks with their
 frames. The learner's versions train the action expert and leave the frozen VLM bit-identical,
@@ -66,9 +66,10 @@ def _robot(redis_url: str, sft: str, out: dict, learner_done: threading.Event) -
         out["error"] = e
 
 
-def test_structrl_awac_trains_a_pi0_tiny_from_transitions_posted_with_images(tmp_path, redis_url, redis_client,
-                                                                              capsys):  # fmt: skip
-    sft = str(tiny_vla_checkpoint(tmp_path / "sft", state_dim=S, cameras=CAMERAS))
+@pytest.mark.parametrize("family", ["pi0", "pi05"])
+def test_structrl_awac_trains_a_tiny_vla_from_transitions_posted_with_images(family, tmp_path, redis_url,
+                                                                             redis_client, capsys):  # fmt: skip
+    sft = str(tiny_vla_checkpoint(tmp_path / "sft", family=family, state_dim=S, cameras=CAMERAS))
     robot: dict = {}
     learner_done = threading.Event()
     thread = threading.Thread(target=_robot, args=(redis_url, sft, robot, learner_done), daemon=True)
@@ -102,13 +103,14 @@ def test_structrl_awac_trains_a_pi0_tiny_from_transitions_posted_with_images(tmp
     # checkpoint holds every tensor: the expert moved, the frozen VLM is the SFT checkpoint's to the bit
     start = load_checkpoint(sft).weights
     version, tensors, config = WeightStore(redis_client, RUN).load()
-    assert version == 2 and config["family"] == "pi0" and config["policy"]["denoise_steps"] == 1
+    assert version == 2 and config["family"] == family and config["policy"]["denoise_steps"] == 1
     assert FROZEN_BASE in config and not any(k.startswith("model.paligemma.") for k in tensors)
     trained = load_checkpoint(summary["checkpoint"])
     assert trained.step == 4 and trained.policy.denoise_steps == 1
     vlm = [k for k in start if k.startswith("paligemma.")]
     assert vlm and all(torch.equal(start[k], trained.weights[k]) for k in vlm)
-    for name in ("action_out_proj.weight", "action_in_proj.weight", "state_proj.weight",
+    conditioning = "state_proj.weight" if family == "pi0" else "time_mlp_in.weight"
+    for name in ("action_out_proj.weight", "action_in_proj.weight", conditioning,
                  "expert.layers.0.self_attn.q_proj.weight"):  # fmt: skip
         assert not torch.equal(start[name], trained.weights[name]), name
         assert torch.equal(trained.weights[name], tensors[f"model.{name}"]), name
