@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from sft_runs import interrupted_sft
 
 from structrl.checkpoint import CheckpointError, find_latest, load_checkpoint
 from structrl.sft import ModelSize, SFTConfig, lr_factor, train_sft
@@ -35,15 +36,7 @@ def test_sft_saves_resumes_and_continues(tmp_path, pushcube_demos):
     assert straight.name == "step_00000006"
     assert (tmp_path / "a" / "checkpoints" / "step_00000003").is_dir()
 
-    class Interrupt(Exception):
-        pass
-
-    def stop_at_4(p):
-        if p.step == 4:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        train_sft(_cfg(pushcube_demos, tmp_path / "b"), on_step=stop_at_4)
+    interrupted_sft(_cfg(pushcube_demos, tmp_path / "b"), at_step=4)
     assert find_latest(tmp_path / "b" / "checkpoints").name == "step_00000003"
     steps_seen = []
     resumed = train_sft(_cfg(pushcube_demos, tmp_path / "b"), on_step=lambda p: steps_seen.append(p.step))

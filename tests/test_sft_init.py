@@ -13,6 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from sft_runs import interrupted_sft
 from vla_checkpoints import TINY_IMPORT, peer_vla_checkpoint, tiny_vla_checkpoint
 from vla_demos import synthetic_image_demos
 
@@ -136,15 +137,7 @@ def test_a_resumed_run_continues_from_its_own_checkpoint_not_the_init(setup, tmp
     imported, demos = setup
     straight = load_checkpoint(train_sft(_cfg(imported, demos, tmp_path / "a")))
 
-    class Interrupt(Exception):
-        pass
-
-    def stop_at_3(p):
-        if p.step == 3:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        train_sft(_cfg(imported, demos, tmp_path / "b"), on_step=stop_at_3)
+    interrupted_sft(_cfg(imported, demos, tmp_path / "b"), at_step=3)
     assert find_latest(tmp_path / "b" / "checkpoints").name == "step_00000002"
     resumed = load_checkpoint(train_sft(_cfg(imported, demos, tmp_path / "b")))
     assert resumed.step == straight.step == 4

@@ -15,6 +15,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from sft_runs import interrupted_sft
 from vla_demos import synthetic_image_demos
 
 from structrl.checkpoint import find_latest, load_checkpoint
@@ -148,15 +149,7 @@ def test_vla_sft_resumes_to_the_same_weights(tmp_path):
     demos = synthetic_image_demos(tmp_path / "push", state_dim=25)
     straight = load_checkpoint(train_sft(_sft([demos], tmp_path / "a")))
 
-    class Interrupt(Exception):
-        pass
-
-    def stop_at_3(p):
-        if p.step == 3:
-            raise Interrupt
-
-    with pytest.raises(Interrupt):
-        train_sft(_sft([demos], tmp_path / "b"), on_step=stop_at_3)
+    interrupted_sft(_sft([demos], tmp_path / "b"), at_step=3)
     assert find_latest(tmp_path / "b" / "checkpoints").name == "step_00000002"
     resumed = load_checkpoint(train_sft(_sft([demos], tmp_path / "b")))
     assert resumed.step == straight.step == 4
