@@ -1,6 +1,7 @@
 # When does structure help? PickCube-v1 needs the gripper and, from 100 demos, a 20-step chunk
 # (SFT 44 % in docs/RESULTS.md), where an AR(1) correlation along the chunk spans 20 steps instead of
-# 5 (the task comes from the checkpoint). structrl against gaussian, each at its PushCube-v1 tuned setting, 3 seeds, 200k env steps.
+# 5 (the task comes from the checkpoint). structrl against gaussian, each at its PushCube-v1 setting (sigma 0.2 in units of the demos'
+# spread, experiments/pushcube-zscore.yaml), 3 seeds, 200k env steps.
 # The checkpoint:
 #   structrl demos --task PickCube-v1 --n 100
 #   structrl sft --demos data/demos/PickCube-v1/pd_ee_delta_pose-n100-seed0 --chunk-size 20 \
@@ -12,5 +13,5 @@ train: {total_env_steps: 200000, eval_every: 4, eval_episodes: 20, tensorboard: 
         ppo.actor_lr: 5.0e-6}
 heldout: {episodes: 50, seed: 300000}
 arms:
-  - {method: gaussian, sigma: 0.1, label: gaussian, seeds: [0, 1, 2]}
-  - {method: structrl, sigma: 0.05, label: structrl, seeds: [0, 1, 2]}
+  - {method: gaussian, sigma: 0.2, label: gaussian, seeds: [0, 1, 2]}
+  - {method: structrl, sigma: 0.2, label: structrl, seeds: [0, 1, 2]}
