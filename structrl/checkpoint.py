@@ -9,6 +9,8 @@ A checkpoint is a directory, written atomically:
                           extra.tasks has each task's instruction and statistics (multi-task SFT)
   stats.json             NormStats
   train_state.safetensors + train_state.json   optional: optimiser tensors / scalars, RNG state
+  tokenizer/tokenizer.json   a VLA whose prompt tokenizer is a tokenizer.json file: its copy, which
+                         the config names by this relative path (the checkpoint moves as one folder)
 Nothing here is pickled: optimiser state is flattened into tensors and JSON scalars.
 
 The model is built through the model registry (`structrl.models.registry`) from the family and
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +37,26 @@ from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of, mod
 
 FORMAT_VERSION = 2
 READABLE_FORMATS = (1, 2)
+TOKENIZER_COPY = "tokenizer/tokenizer.json"  # relative to the checkpoint directory
+
+
+def same_model(a: Any, b: Any) -> bool:
+    """Whether two model configs describe the same model: equal but for where their tokenizer.json
+    lies (each checkpoint carries its own copy; the file's sha256 is still compared)."""
+
+    def portable(cfg: Any) -> dict:
+        d = cfg.to_dict()
+        if _tokenizer_file(d) is not None:
+            d = {**d, "tokenizer": {k: v for k, v in d["tokenizer"].items() if k != "path"}}
+        return d
+
+    return type(a) is type(b) and portable(a) == portable(b)
+
+
+def _tokenizer_file(model_dict: dict) -> str | None:
+    """The tokenizer.json a model config names, if its prompt tokenizer is one."""
+    spec = model_dict.get("tokenizer") if isinstance(model_dict, dict) else None
+    return spec.get("path") if isinstance(spec, dict) and spec.get("kind") == "tokenizer_json" else None
 
 
 class CheckpointError(ValueError):
@@ -189,10 +212,18 @@ def save_checkpoint(
         if extra_weights:
             extras = {k: v.detach().cpu().contiguous() for k, v in extra_weights.items()}
             save_file(extras, str(tmp / "extra.safetensors"))
+        model_dict = model.config.to_dict()
+        source = _tokenizer_file(model_dict)
+        if source is not None:  # the checkpoint carries its tokenizer, named relative to itself
+            if not Path(source).is_file():
+                raise CheckpointError(f"the model's tokenizer {source} is not a file; cannot save it with {path}")
+            (tmp / TOKENIZER_COPY).parent.mkdir()
+            shutil.copyfile(source, tmp / TOKENIZER_COPY)
+            model_dict = {**model_dict, "tokenizer": {**model_dict["tokenizer"], "path": TOKENIZER_COPY}}
         config = {
             "format": FORMAT_VERSION,
             "family": family,
-            "model": model.config.to_dict(),
+            "model": model_dict,
             "policy": asdict(policy),
             "step": int(step),
             "extra": extra or {},
@@ -233,6 +264,10 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if version not in READABLE_FORMATS:
         raise CheckpointError(f"checkpoint {path} has format {version!r}, expected one of {READABLE_FORMATS}")
     family = config.get("family", DEFAULT_FAMILY)
+    tokenizer = _tokenizer_file(config.get("model"))
+    if tokenizer is not None and not Path(tokenizer).is_absolute():  # the checkpoint's own copy
+        spec = config["model"]["tokenizer"]
+        config["model"] = {**config["model"], "tokenizer": {**spec, "path": str((path / tokenizer).resolve())}}
     try:
         cfg = model_config(family, config["model"])
         policy = PolicyConfig(**config["policy"])

@@ -37,6 +37,7 @@ from structrl.checkpoint import (
     load_checkpoint,
     load_train_state,
     load_weights_strict,
+    same_model,
     save_checkpoint,
 )
 from structrl.data.dataset import ChunkBatch, DemoSet, load_demos, make_chunk_batch
@@ -360,7 +361,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
     if latest is not None:
         ckpt = load_checkpoint(latest)
-        if ckpt.family != family or ckpt.model_config != model_cfg:
+        if ckpt.family != family or not same_model(ckpt.model_config, model_cfg):
             raise CheckpointError(
                 f"cannot resume from {latest}: its model config {ckpt.family} {ckpt.model_config} differs from "
                 f"this run's {family} {model_cfg}"

@@ -105,6 +105,29 @@ def obs_for(cameras, b: int = 3) -> Observation:
 
 
 # ---------------------------------------------------------------------------- round trips
+def test_a_checkpoint_carries_its_tokenizer_and_loads_after_a_move(tmp_path):
+    """The config names the checkpoint's own tokenizer.json by a relative path, so the folder can be
+    copied or moved as one; a checkpoint saved from it carries its own copy again."""
+    import shutil
+    from pathlib import Path
+
+    from structrl.checkpoint import save_checkpoint
+
+    _, peer, _ = write_peer(tmp_path, "lerobot", "pi05")
+    out = import_checkpoint("lerobot", peer, tmp_path / "ours", options=TINY)
+    assert json.loads((out / "config.json").read_text())["model"]["tokenizer"]["path"] == "tokenizer/tokenizer.json"
+    moved = Path(shutil.move(out, tmp_path / "elsewhere" / "pi05"))
+    ckpt = load_checkpoint(moved)
+    assert ckpt.model_config.tokenizer["path"] == str((moved / "tokenizer" / "tokenizer.json").resolve())
+    built = ckpt.build_model()
+    expected = built.tokenizer.encode(INSTRUCTIONS[0])
+    again = save_checkpoint(tmp_path / "again", model=built, policy=ckpt.policy, stats=ckpt.stats, step=1)
+    shutil.rmtree(moved)  # the copy does not point back at its source
+    rebuilt = load_checkpoint(again).build_model()
+    assert (again / "tokenizer" / "tokenizer.json").read_bytes() == (peer / "tokenizer.json").read_bytes()
+    assert rebuilt.tokenizer.encode(INSTRUCTIONS[0]) == expected and len(expected) > 1
+
+
 @pytest.mark.parametrize("layout", ["openpi", "lerobot"])
 @pytest.mark.parametrize("family", ["pi0", "pi05"])
 def test_a_peer_checkpoint_imports_to_a_model_with_the_source_outputs(tmp_path, layout, family):

@@ -127,8 +127,10 @@ def test_the_trained_multi_task_model_reads_the_instruction(tmp_path):
     (+0.5 / -0.5 in every dim): only the prompt can tell the model which to give."""
     push = synthetic_image_demos(tmp_path / "push", task="PushCube-v1", action=0.5, seed=0)
     pick = synthetic_image_demos(tmp_path / "pick", task="PickCube-v1", action=-0.5, seed=0)
+    # in controller units: z-scored per task, each task's constant action would be its own
+    # statistics' mean, and the prompt would have nothing left to tell
     ckpt = train_sft(_sft([push, pick], tmp_path / "sft", steps=300, batch_size=16, checkpoint_every=300,
-                          warmup_steps=10, lr=1e-3))  # fmt: skip
+                          warmup_steps=10, lr=1e-3, action_norm="none"))  # fmt: skip
     policy = FlowPolicy.from_checkpoint(ckpt)
     rng = np.random.default_rng(7)  # observations from the demos' distribution, none of the demos'
     obs = {"state": rng.normal(size=(4, 25)).astype(np.float32),

@@ -467,17 +467,14 @@ def import_checkpoint(
     if DTYPES[dtype] is not None:
         weights = {k: v.to(DTYPES[dtype]) for k, v in weights.items()}
     model.load_state_dict(weights, strict=True, assign=True)
-    # the config names the tokenizer's copy inside the checkpoint, where it will be after the rename
-    final = out.resolve() / "tokenizer" / "tokenizer.json"
-    model.config = replace(peer.config, tokenizer={**peer.config.tokenizer, "path": str(final)})
+    # save_checkpoint copies the tokenizer.json into the checkpoint and names the copy relative to it
+    model.config = replace(peer.config, tokenizer={**peer.config.tokenizer, "path": str(peer.tokenizer_file)})
     policy = PolicyConfig(task=task, control_mode=control_mode, denoise_steps=peer.denoise_steps, obs_mode="rgb")
     stage = out.parent / f".{out.name}.import-{os.getpid()}"
     shutil.rmtree(stage, ignore_errors=True)
     try:
         save_checkpoint(stage, model=model, policy=policy, stats=peer.stats, step=0,
                         extra={"imported": {"from": source, "path": str(Path(path).resolve())}})  # fmt: skip
-        (stage / "tokenizer").mkdir()
-        shutil.copyfile(peer.tokenizer_file, stage / "tokenizer" / "tokenizer.json")
         if out.exists():
             out.rmdir()  # empty, checked above
         stage.rename(out)
