@@ -179,11 +179,12 @@ class EvalConfig:
 
 
 def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
-    """The ActFn `structrl eval` runs: the deterministic policy, or with --explore the agent of that
-    method (a checkpoint that saved the same method's exploration keeps its noise head)."""
+    """(the ActFn `structrl eval` runs, the exploration it runs with or None): the deterministic
+    policy, or with --explore the agent of that method (a checkpoint that saved the same method's
+    exploration keeps its noise head; --denoise-steps then replaces only the Euler steps)."""
     k = cfg.execute_steps
     if cfg.explore is None:
-        return lambda obs, gen: policy.act(obs, generator=gen)[:, :k]
+        return (lambda obs, gen: policy.act(obs, generator=gen)[:, :k]), None
     from services.presets import method
     from structrl.agent import Agent, ExplorationSpec
 
@@ -192,10 +193,14 @@ def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
     exploration = method(cfg.explore, cfg.sigma, stats=ckpt.stats)
     if saved is not None and saved.method == cfg.explore and cfg.sigma is None:
         exploration = saved  # the trained run's own scales and noise head
-    if cfg.denoise_steps is not None:
+    agent = Agent.from_checkpoint(ckpt, exploration)
+    if cfg.denoise_steps is not None and cfg.denoise_steps != agent.scheme.denoise_steps:
+        heads = agent.tensors()  # the loaded heads, under the same names at any T
         exploration = dataclasses.replace(exploration, denoise_steps=cfg.denoise_steps)
-    agent = Agent.from_checkpoint(ckpt, exploration).to(cfg.device)
-    return lambda obs, gen: agent.act(obs, generator=gen)[0][:, :k]
+        agent = Agent.from_checkpoint(ckpt, exploration)
+        agent.load_tensors(heads)
+    agent = agent.to(cfg.device)
+    return (lambda obs, gen: agent.act(obs, generator=gen)[0][:, :k]), exploration
 
 
 def run_eval(cfg: Flags[EvalConfig]) -> dict:
@@ -208,7 +213,9 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
         policy.config = dataclasses.replace(policy.config, denoise_steps=cfg.denoise_steps)
     # the policy's observation: a VLA's cameras rendered at its image size, and its task's prompt
     spec = policy.env_spec(max_episode_steps=cfg.max_episode_steps, backend="cpu")
-    out = Path(cfg.out) if cfg.out else Path(ckpt.path) / "eval.json"
+    # an exploring evaluation does not replace the checkpoint's deterministic one
+    default = f"eval-explore-{cfg.explore}.json" if cfg.explore else "eval.json"
+    out = Path(cfg.out) if cfg.out else Path(ckpt.path) / default
     bar = _progress(cfg.episodes, f"eval {spec.task}")
     wins = 0
 
@@ -218,7 +225,7 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
         bar.update(1)
         bar.set_postfix(success=f"{wins / bar.n:.2f}")
 
-    act = eval_act(cfg, ckpt, policy)
+    act, exploration = eval_act(cfg, ckpt, policy)
     try:
         report = evaluate(
             act,
@@ -233,7 +240,7 @@ def run_eval(cfg: Flags[EvalConfig]) -> dict:
     result = report.to_dict()
     result["checkpoint"] = str(ckpt.path)
     result["execute_steps"] = cfg.execute_steps
-    result["explore"] = None if cfg.explore is None else {"method": cfg.explore, "sigma": cfg.sigma}
+    result["explore"] = None if exploration is None else exploration.to_dict()
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(

@@ -163,10 +163,10 @@ class Agent(nn.Module):
             return
         want = FrozenBase.from_dict(config[FROZEN_BASE])
         base = self if base is None else base
+        names = tuple(base.frozen_names())  # a tensor missing for another reason fails the strict load below
         own = base.state_dict()
-        names = tuple(sorted(set(own) - set(tensors)))
         have = base.frozen_base(names)
-        merged = merge(tensors, own, want, have=have, source=source)
+        merged = merge(tensors, {k: own[k] for k in names}, want, have=have, source=source)
         if base is self:  # the frozen part is in place already: copy the shipped tensors only
             check_weights_strict(own, merged, source="agent tensors")
             self.load_state_dict(tensors, strict=False)

@@ -40,17 +40,17 @@ READABLE_FORMATS = (1, 2)
 TOKENIZER_COPY = "tokenizer/tokenizer.json"  # relative to the checkpoint directory
 
 
+def portable_model(model_dict: dict) -> dict:
+    """A model config (`to_dict()`) without where its tokenizer.json lies: each checkpoint carries its
+    own copy, so two configs of one model differ there (the file's sha256 stays in)."""
+    if _tokenizer_file(model_dict) is None:
+        return model_dict
+    return {**model_dict, "tokenizer": {k: v for k, v in model_dict["tokenizer"].items() if k != "path"}}
+
+
 def same_model(a: Any, b: Any) -> bool:
-    """Whether two model configs describe the same model: equal but for where their tokenizer.json
-    lies (each checkpoint carries its own copy; the file's sha256 is still compared)."""
-
-    def portable(cfg: Any) -> dict:
-        d = cfg.to_dict()
-        if _tokenizer_file(d) is not None:
-            d = {**d, "tokenizer": {k: v for k, v in d["tokenizer"].items() if k != "path"}}
-        return d
-
-    return type(a) is type(b) and portable(a) == portable(b)
+    """Whether two model configs describe the same model (equal but for their tokenizer copy's place)."""
+    return type(a) is type(b) and portable_model(a.to_dict()) == portable_model(b.to_dict())
 
 
 def _tokenizer_file(model_dict: dict) -> str | None:

@@ -147,9 +147,12 @@ def test_eval_explore_runs_the_exploring_policy_with_its_noise(tiny_checkpoint, 
     policy = FlowPolicy.from_checkpoint(ckpt)
     obs = {"state": np.random.default_rng(0).normal(size=(4000, 9)).astype(np.float32)}
     sigma = 0.3
-    det = eval_act(EvalConfig(checkpoint=path), ckpt, policy)(obs, torch.Generator().manual_seed(1))
+    det_act, none = eval_act(EvalConfig(checkpoint=path), ckpt, policy)
+    det = det_act(obs, torch.Generator().manual_seed(1))
+    assert none is None
     assert np.array_equal(det, policy.act(obs, generator=torch.Generator().manual_seed(1)))
-    noisy = eval_act(EvalConfig(checkpoint=path, explore=method, sigma=sigma), ckpt, policy)
+    noisy, exploration = eval_act(EvalConfig(checkpoint=path, explore=method, sigma=sigma), ckpt, policy)
+    assert (exploration.method, exploration.sigma) == (method, sigma)
     executed = noisy(obs, torch.Generator().manual_seed(1))
     _, sampled = Agent.from_checkpoint(ckpt, preset(method, sigma)).act(obs, generator=torch.Generator().manual_seed(1))
     noise = executed - sampled.clean.numpy()  # the executed chunk less its own noise-free chunk

@@ -25,6 +25,7 @@ import torch
 from services.inference.schema import ActRequest, PolicySpec
 from structrl.acting import act
 from structrl.agent import Agent
+from structrl.checkpoint import portable_model
 from structrl.data.normalize import pad_state
 from structrl.models.registry import DEFAULT_FAMILY
 from structrl.rng import RowGenerators
@@ -55,7 +56,8 @@ def _architecture(config: dict) -> tuple:
     policy = config.get("policy")
     if isinstance(policy, dict):
         policy = {k: v for k, v in policy.items() if k != "denoise_steps"}
-    return config.get("family", DEFAULT_FAMILY), config.get("model"), policy
+    model = config.get("model")
+    return config.get("family", DEFAULT_FAMILY), portable_model(model) if isinstance(model, dict) else model, policy
 
 
 def policy_spec(agent: Agent) -> PolicySpec:
@@ -167,7 +169,8 @@ class PolicyEngine:
             )
             or config.get("policy") != asdict(spare.policy)  # and so are the denoising steps
         ):
-            spare = Agent.from_config(config).to(self.device).eval()
+            # the served model's own config: the same model, with its tokenizer where this server has it
+            spare = Agent.from_config({**config, "model": self._config["model"]}).to(self.device).eval()
         # the active agent keeps serving meanwhile; a version over a frozen base takes that part
         # from it (the checkpoint the server started from), after checking its identity
         spare.load_versioned(tensors, config, base=self._active, source=f"version {version}")

@@ -149,3 +149,27 @@ def test_the_small_decoders_versions_carry_every_tensor_as_before(tiny_checkpoin
     _assert_bit_identical(engine._active.tensors(), learner.tensors())
     # a server following the run alone builds the policy from the version, as before
     assert build_app(ServeConfig(run="run", wait_for_weights_s=1.0), redis_url=redis_url) is not None
+
+
+def test_the_server_takes_versions_whose_tokenizer_copy_lies_elsewhere_and_names_another_methods_heads(
+    checkpoints, tmp_path
+):
+    """A learner resumed from its own checkpoint names its own tokenizer copy: the server, started
+    from the SFT checkpoint, serves its versions all the same (the place is not the model). A version
+    of another exploration method is refused for its heads, not blamed on the frozen base."""
+    from services.inference.engine import _architecture
+    from services.presets import method
+
+    learner = _trained(checkpoints[("pi0", 0)])
+    tensors, config = learner.versioned()
+    moved = {**config, "model": {**config["model"], "tokenizer": {"kind": "tokenizer_json", "path": "/a/tok.json",
+                                                                  "sha256": "ab"}}}  # fmt: skip
+    served = {**config, "model": {**config["model"], "tokenizer": {**moved["model"]["tokenizer"], "path": "/b/t.json"}}}
+    assert _architecture(moved) == _architecture(served)
+    other = {**served, "model": {**served["model"], "tokenizer": {**served["model"]["tokenizer"], "sha256": "cd"}}}
+    assert _architecture(other) != _architecture(served)  # another tokenizer file is another model
+
+    gaussian = Agent.from_checkpoint(checkpoints[("pi0", 0)], method("gaussian", 0.2))
+    with pytest.raises(ValueError) as refused:
+        gaussian.load_versioned(tensors, config)  # the learner's structrl heads over the same base
+    assert "frozen base" not in str(refused.value) and "scheme." in str(refused.value)
