@@ -22,7 +22,8 @@ default the method and each setting, e.g. `structrl-sigma0.1-actor_lr2e-05`) and
 Runs go seed by seed (every arm's seed 0 first), so a sweep cut short still compares arms on
 equal seeds. A run counts as finished once `<data_dir>/<run_id>/heldout.json` (or, without a
 held-out evaluation, `summary.json`) exists; an unfinished run is started again with the same
-command, which resumes it from its last checkpoint. After each run its config, evaluations,
+command, which resumes it from its last checkpoint; a run directory records the command that
+made it (sweep_command.json), and one that another command made is refused. After each run its config, evaluations,
 history, summary and held-out report are copied to `<data_dir>/<run_id>/` (checkpoints stay in
 `<out_dir>`), so that a finished run can be committed before the next one starts.
 """
@@ -181,6 +182,21 @@ def heldout_command(spec: SweepSpec, run_dir: Path) -> list[str]:
             "--out", str(run_dir / "heldout.json")]  # fmt: skip
 
 
+def claim_run_dir(run_dir: Path, cmd: list[str]) -> None:
+    """Mark `run_dir` as this train command's (its arguments in sweep_command.json), or check that
+    an existing one is: a directory that another spec or an older sweep left under the same run id
+    is refused (ValueError naming it), never resumed or evaluated as this spec's run."""
+    marker, args = run_dir / "sweep_command.json", cmd[1:]  # not the interpreter's path
+    if run_dir.exists():
+        made = json.loads(marker.read_text()) if marker.exists() else None
+        if made != args:
+            raise ValueError(f"{run_dir} holds a run that another command made ({' '.join(made) if made else 'unknown'}"
+                             f"), not {' '.join(args)}: move it away or give the spec another out_dir")  # fmt: skip
+        return
+    run_dir.mkdir(parents=True)
+    marker.write_text(json.dumps(args))
+
+
 def _run_child(cmd: list[str]) -> None:
     """Run a `structrl` command to its end. A stop signal to the sweep is passed on to the child
     (started in a session of its own, so a terminal's Ctrl-C reaches it once, through us), which
@@ -227,6 +243,7 @@ def run_sweep(spec: SweepSpec, *, dry_run: bool = False) -> dict:
             print(" ".join(cmd))
             continue
         run_dir = spec.out_dir / rid
+        claim_run_dir(run_dir, cmd)
         summary = run_dir / "summary.json"
         status = json.loads(summary.read_text()).get("status") if summary.exists() else None
         if status != "finished":

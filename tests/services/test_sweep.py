@@ -74,6 +74,23 @@ def test_a_dry_run_prints_every_command_and_writes_nothing(tmp_path, capsys):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["spec.yaml"]
 
 
+def test_a_run_dir_that_another_command_made_is_refused_not_reused(tmp_path):
+    """A finished run left under the same run id by another spec (another checkpoint, say) is
+    neither evaluated nor copied as this spec's; the sweep names it and stops."""
+    raw = {"name": "r", "checkpoint": "new-ckpt", "out_dir": str(tmp_path / "runs"), "data_dir": str(tmp_path / "data"),
+           "grid": {"method": ["gaussian"]}}  # fmt: skip
+    spec = load_spec(_write(tmp_path, raw))
+    old = tmp_path / "runs" / "gaussian-s0"
+    old.mkdir(parents=True)
+    (old / "summary.json").write_text(json.dumps({"status": "finished", "checkpoint": "old-ckpt"}))
+    with pytest.raises(ValueError, match=r"gaussian-s0 holds a run that another command made \(unknown\)"):
+        run_sweep(spec)
+    (old / "sweep_command.json").write_text(json.dumps(["-m", "services.cli", "train", "--checkpoint", "old-ckpt"]))
+    with pytest.raises(ValueError, match=r"another command made \(-m services.cli train --checkpoint old-ckpt\)"):
+        run_sweep(spec)
+    assert not (tmp_path / "data" / "gaussian-s0").exists()
+
+
 def _sweep(spec_path: Path, cwd: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     env.pop("REDIS_URL", None), env.pop("RAY_ADDRESS", None)
