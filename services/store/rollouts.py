@@ -14,7 +14,10 @@ travel raw, or with `image_codec` as one lossless image file per array (the repl
 `ImageCodec`, PNG: `services.store.images.encode_frames`); the meta map's `frames` entry names
 those arrays with their shapes and codec, and the learner's pop gives back the exact frames.
 Only lossless codecs are taken: PPO scores each chunk under the frames the policy acted on, and a
-lossy copy would move the ratio away from 1 before any update.
+lossy copy would move the ratio away from 1 before any update. A pop reads each batch's tags and
+`frames` entry, drops the stale batches, and only then decodes the files of the fresh ones: a
+stale batch costs no image decoding (so one whose files are corrupt is counted stale, and a fresh
+one with corrupt files is dropped and counted malformed).
 
 Delivery is at most once: batches popped by a learner that then crashes are lost, which is
 acceptable for on-policy data (it would be stale after the restart anyway). Redis going away in
@@ -118,9 +121,10 @@ class RolloutQueue:
         deadline = time.monotonic() + max(timeout, 0.0)
         while True:
             raw = self._take(max_items, deadline)
-            batches = self._decode(raw)
-            fresh = [b for b in batches if b.version >= oldest_ok]
-            n_stale = len(batches) - len(fresh)
+            unpacked = self._unpack(raw)
+            kept = [(b, frames) for b, frames in unpacked if b.version >= oldest_ok]
+            n_stale = len(unpacked) - len(kept)
+            fresh = self._decode_frames(kept)  # after the filter: a stale batch's files are never decoded
             if n_stale:
                 with contextlib.suppress(*UNREACHABLE):  # the fresh batches matter more than the count
                     self._client.incrby(self._stale, n_stale)
@@ -143,8 +147,10 @@ class RolloutQueue:
                 rest = self._client.lpop(self._queue, max_items - 1)
         return [first[1], *(rest or [])]
 
-    def _decode(self, raw: list[bytes]) -> list[RolloutBatch]:
-        out: list[RolloutBatch] = []
+    def _unpack(self, raw: list[bytes]) -> list[tuple[RolloutBatch, list[_EncodedFrames]]]:
+        """Each well-formed item as a batch whose frames arrays still hold their image files, with
+        the `frames` entry read; the others are counted malformed."""
+        out = []
         n_malformed = 0
         for item in raw:
             try:
@@ -152,16 +158,35 @@ class RolloutQueue:
                 version, worker_id = meta.pop(VERSION), meta.pop(WORKER_ID)
                 if not isinstance(version, int) or not isinstance(worker_id, str):
                     raise SerializationError(f"bad version {version!r} or worker_id {worker_id!r}")
-                _decode_frames(arrays, meta.pop(FRAMES, {}))
+                frames = _frames_entry(arrays, meta.pop(FRAMES, {}))
             except (SerializationError, KeyError):
                 # One bad producer must not stop the learner: count it where monitoring can see it.
                 n_malformed += 1
                 continue
-            out.append(RolloutBatch(arrays=arrays, version=version, worker_id=worker_id, meta=meta))
-        if n_malformed:
-            with contextlib.suppress(*UNREACHABLE):
-                self._client.incrby(self._malformed, n_malformed)
+            out.append((RolloutBatch(arrays=arrays, version=version, worker_id=worker_id, meta=meta), frames))
+        self._count_malformed(n_malformed)
         return out
+
+    def _decode_frames(self, unpacked: list[tuple[RolloutBatch, list[_EncodedFrames]]]) -> list[RolloutBatch]:
+        """The batches with their frames decoded (in place); one whose files do not decode is
+        dropped and counted malformed."""
+        out: list[RolloutBatch] = []
+        n_malformed = 0
+        for batch, frames in unpacked:
+            try:
+                for f in frames:
+                    batch.arrays[f.name] = decode_frames(f.codec, batch.arrays[f.name].tobytes(), f.shape, f.name)
+            except SerializationError:
+                n_malformed += 1
+                continue
+            out.append(batch)
+        self._count_malformed(n_malformed)
+        return out
+
+    def _count_malformed(self, n: int) -> None:
+        if n:
+            with contextlib.suppress(*UNREACHABLE):
+                self._client.incrby(self._malformed, n)
 
     def depth(self) -> int:
         """Batches waiting in the queue (stale ones included until popped)."""
@@ -180,11 +205,21 @@ class RolloutQueue:
         self._client.delete(self._queue)
 
 
-def _decode_frames(arrays: dict[str, np.ndarray], frames: object) -> None:
-    """Replace each array the meta's `frames` entry names by its decoded frames (in place);
-    SerializationError naming the field on anything that is not such an entry."""
+@dataclass(frozen=True)
+class _EncodedFrames:
+    """A frames array of a popped batch, still one image file (uint8 bytes [L]) until decoded."""
+
+    name: str
+    codec: ImageCodec
+    shape: tuple[int, ...]  # [K, H, W, 3]
+
+
+def _frames_entry(arrays: dict[str, np.ndarray], frames: object) -> list[_EncodedFrames]:
+    """The arrays the meta's `frames` entry names, with their codecs and shapes; SerializationError
+    naming the field on anything that is not such an entry. Reads no image file."""
     if not isinstance(frames, dict):
         raise SerializationError(f"meta {FRAMES!r} must be a map, got {type(frames).__name__}")
+    out = []
     for name, entry in frames.items():
         if name not in arrays:
             raise SerializationError(f"meta {FRAMES!r} names field {name!r}, which the batch lacks")
@@ -198,4 +233,5 @@ def _decode_frames(arrays: dict[str, np.ndarray], frames: object) -> None:
         stored = arrays[name]
         if stored.dtype != np.uint8 or stored.ndim != 1:
             raise SerializationError(f"field {name!r}: an encoded image must be uint8 bytes [L]")
-        arrays[name] = decode_frames(image_codec, stored.tobytes(), tuple(shape), name)
+        out.append(_EncodedFrames(name, image_codec, tuple(shape)))
+    return out

@@ -15,6 +15,7 @@ import redis
 import torch
 
 from services.store import (
+    ImageCodec,
     MixedSampler,
     RedisServerError,
     ReplayBuffer,
@@ -524,6 +525,27 @@ def test_rollout_pop_blocks_until_fresh(redis_client, other_client):
     assert [b.worker_id for b in got] == ["new"] and time.monotonic() - t0 < 5
     assert queue.dropped_stale() == 1
     timer.join()
+
+
+def test_rollout_frames_are_decoded_after_the_staleness_filter(redis_client):
+    """A stale batch is dropped before its image files are read: with corrupt files it is counted
+    stale, while a fresh batch with corrupt files is dropped and counted malformed."""
+    queue = RolloutQueue(redis_client, "run1", max_staleness=1, image_codec=ImageCodec("png"))
+    frames = np.random.default_rng(0).integers(0, 256, (3, 8, 8, 3), dtype=np.uint8)
+    queue.push({**_batch(0), "images/base": frames}, version=5, worker_id="good")
+    entry = {"images/base": {"shape": [3, 8, 8, 3], "codec": ["png"]}}
+    corrupt = {**_batch(0), "images/base": np.frombuffer(b"\x89PNG\r\n\x1a\n not a png", np.uint8)}
+    for version, worker in ((2, "stale"), (5, "fresh")):
+        meta = {"version": version, "worker_id": worker, "frames": entry}
+        redis_client.rpush("structrl:run:run1:rollouts:queue", pack_arrays(corrupt, meta))
+    [batch] = queue.pop(current_version=5, max_items=10, timeout=0)
+    assert batch.worker_id == "good" and np.array_equal(batch.arrays["images/base"], frames)
+    assert queue.dropped_stale() == 1 and queue.dropped_malformed() == 1
+    # a `frames` entry that is not one is malformed whatever the batch's version
+    redis_client.rpush("structrl:run:run1:rollouts:queue",
+                       pack_arrays(corrupt, {"version": 2, "worker_id": "w", "frames": ["images/base"]}))  # fmt: skip
+    assert queue.pop(current_version=5, max_items=10, timeout=0) == []
+    assert queue.dropped_stale() == 1 and queue.dropped_malformed() == 2
 
 
 # -- replay buffers ---------------------------------------------------------------------------
