@@ -28,7 +28,6 @@ Episodes continue across segments: `done`/`truncated` mark where one ended.
 
 from __future__ import annotations
 
-import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -37,13 +36,13 @@ import torch
 
 from structrl.exploration import Sampled
 from structrl.models.base import Observation
+from structrl.vla_fields import CAMERA_NAME, prompt_text, prompt_utf8
 
 # names of the arrays on the wire
 SAMPLED_PREFIX = "sampled."
 IMAGES_PREFIX = "images/"
 FINAL_IMAGES_PREFIX = "final_images/"
 PROMPT = "prompt"
-CAMERA_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 _TRANSITIONS = ("obs", "final_obs", "reward", "done", "truncated", "success")
 _EPISODES = {"ep_return": np.float32, "ep_success": bool, "ep_length": np.int64}
 
@@ -131,7 +130,7 @@ class Segment:
         out.update({IMAGES_PREFIX + c: np.asarray(x) for c, x in self.images.items()})
         out.update({FINAL_IMAGES_PREFIX + c: np.asarray(x) for c, x in self.final_images.items()})
         if self.prompt is not None:
-            out[PROMPT] = np.frombuffer(self.prompt.encode("utf-8"), np.uint8)
+            out[PROMPT] = np.frombuffer(prompt_utf8(self.prompt), np.uint8)
         return out
 
     @classmethod
@@ -175,9 +174,9 @@ def _prompt(raw: np.ndarray | None) -> str | None:
             f"segment field {PROMPT!r}: {raw.dtype} {list(raw.shape)}, expected UTF-8 bytes as uint8 [L]"
         )
     try:
-        return raw.tobytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise SegmentError(f"segment field {PROMPT!r}: not UTF-8 ({e.reason} at byte {e.start})") from None
+        return prompt_text(raw.tobytes())
+    except ValueError as e:
+        raise SegmentError(f"segment field {PROMPT!r}: {e}") from None
 
 
 @dataclass(frozen=True, eq=False)

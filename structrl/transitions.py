@@ -20,6 +20,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from structrl.vla_fields import prompt_text, prompt_utf8
+
 OBS_IMAGES = "obs_images/"
 NEXT_OBS_IMAGES = "next_obs_images/"
 PROMPT = "prompt"
@@ -34,10 +36,7 @@ def image_field(camera: str, *, next_obs: bool = False) -> str:
 
 def prompt_bytes(prompt: str) -> bytes:
     """The prompt's UTF-8 bytes; ValueError, saying why, when they cannot be stored in a row."""
-    try:
-        raw = prompt.encode("utf-8")
-    except UnicodeEncodeError as e:
-        raise ValueError(f"not encodable as UTF-8 ({e.reason} at character {e.start})") from None
+    raw = prompt_utf8(prompt)
     if len(raw) > PROMPT_BYTES:
         raise ValueError(f"{len(raw)} bytes of UTF-8; a replay row stores at most {PROMPT_BYTES}")
     return raw
@@ -67,9 +66,9 @@ def unpack_prompts(packed: np.ndarray, lengths: np.ndarray) -> list[str]:
         raw = row[:n].tobytes()
         if raw not in cache:
             try:
-                cache[raw] = raw.decode("utf-8")
-            except UnicodeDecodeError as e:
-                raise ValueError(f"a stored prompt is not UTF-8 ({e.reason} at byte {e.start})") from None
+                cache[raw] = prompt_text(raw)
+            except ValueError as e:
+                raise ValueError(f"a stored prompt is {e}") from None
         out.append(cache[raw])
     return out
 

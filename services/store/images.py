@@ -25,8 +25,10 @@ from typing import Literal
 import numpy as np
 
 from services.store.serialize import SerializationError
+from structrl.transitions import NEXT_OBS_IMAGES, OBS_IMAGES
+from structrl.vla_fields import CAMERA_NAME
 
-IMAGE_FIELD = re.compile(r"(?:obs|next_obs)_images/(?P<camera>[A-Za-z0-9][A-Za-z0-9_.-]{0,63})")
+IMAGE_FIELD = re.compile(f"(?:{re.escape(OBS_IMAGES)}|{re.escape(NEXT_OBS_IMAGES)})(?P<camera>{CAMERA_NAME.pattern})")
 _SIGNATURES = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 PNG_LEVEL = 1
 
