@@ -40,7 +40,7 @@ from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.metrics import write_ray_discovery
 from services.presets import TASKS, method
 from services.process import StopSignals, init_process, keep_signal_handlers, stop_on_signals
-from services.rollout.worker import ROLLOUT_IMAGES, RolloutWorker, WorkerConfig
+from services.rollout.worker import RolloutWorker, WorkerConfig, rollout_image_codec
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
 from services.store.memory import DEFAULT_MAXMEMORY, parse_bytes
@@ -112,8 +112,7 @@ class TrainConfig:
             raise ValueError("envs_per_worker must be >= 1")
         if self.eval_every < 1 or self.checkpoint_every < 1:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
-        if self.rollout_images not in ROLLOUT_IMAGES:
-            raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {self.rollout_images!r}")
+        rollout_image_codec(self.rollout_images)  # validates
         parse_bytes(self.redis_maxmemory)
 
 

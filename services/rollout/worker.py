@@ -29,6 +29,13 @@ from structrl.rollout import SegmentCollector
 ROLLOUT_IMAGES = ("png", "raw")  # how a segment's frames travel through the rollout queue
 
 
+def rollout_image_codec(rollout_images: str) -> ImageCodec | None:
+    """The rollout queue's codec for `rollout_images` (None: raw); ValueError naming the choices."""
+    if rollout_images not in ROLLOUT_IMAGES:
+        raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {rollout_images!r}")
+    return ImageCodec("png") if rollout_images == "png" else None
+
+
 @dataclass(frozen=True)
 class WorkerConfig:
     checkpoint: str  # the SFT checkpoint the run starts from (architecture, normalisation)
@@ -42,8 +49,7 @@ class WorkerConfig:
     metrics_port: int | None = 0  # None: no metrics endpoint; 0: a free port
 
     def __post_init__(self) -> None:
-        if self.rollout_images not in ROLLOUT_IMAGES:
-            raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {self.rollout_images!r}")
+        rollout_image_codec(self.rollout_images)  # validates
 
 
 class RolloutWorker:
@@ -54,7 +60,7 @@ class RolloutWorker:
         self.name = f"worker-{index}"
         self.client = connect(redis_url)
         self.weights = WeightStore(self.client, run_id)
-        codec = ImageCodec("png") if cfg.rollout_images == "png" else None
+        codec = rollout_image_codec(cfg.rollout_images)
         self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness, image_codec=codec)
         self.registry = RunRegistry(self.client)
         self.metrics = RolloutMetrics.create(self.name)
