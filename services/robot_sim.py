@@ -11,6 +11,12 @@ leaving the workspace by more than a margin) ends an episode as a failure (termi
 reward) and the time limit as a truncation; both transitions are kept as evidence. The ten
 fastest successful episodes so far are also sent to the demo buffer.
 
+A policy with named cameras (pi0 / pi0.5: `GET /v1/policy` lists them with their image size and
+whether a prompt is required) gets the sensor cameras of the same names rendered at that size,
+and the task's instruction as its prompt; its transitions carry the frames of both observations
+and the prompt. `--camera-map POLICY=SENSOR` renders another sensor for a policy camera (an
+imported openpi checkpoint's base_0_rgb from the base camera).
+
 Faults: a server that does not answer is retried with backoff while the robot holds still, and
 the next chunk is always requested for the current observation, so a chunk is never executed
 twice. Transitions wait in memory until the server acknowledges them (transition ids make the
@@ -55,6 +61,7 @@ class RobotSimConfig:
     explore: bool = True
     send_every: int = 8  # chunks between transition posts (and at every episode end)
     run_name: str = "robot-sim"  # prefix of transition ids
+    camera_map: tuple[str, ...] = ()  # POLICY_CAMERA=SENSOR (e.g. base_0_rgb=base); unmapped: the same name
     out: str | None = None
     timeout: float = 10.0
 
@@ -65,6 +72,40 @@ class RobotSimConfig:
             raise ValueError(f"intervention_rate must be in [0, 1], got {self.intervention_rate}")
         if any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
             raise ValueError("workspace_low must be below workspace_high on every axis")
+        camera_map(self.camera_map)
+
+    def sensors(self, cameras: list[str]) -> dict[str, str]:
+        """The sensor camera rendered for each of the served policy's cameras."""
+        from structrl.envs.maniskill import CAMERA_SENSORS
+
+        if cameras == ["rgb"]:
+            raise ValueError("the served policy is the small decoder reading the rgb image, which the AWAC learner "
+                             "cannot train on; robot-sim drives state policies and policies with named cameras "
+                             "(pi0 / pi0.5)")  # fmt: skip
+        mapped = camera_map(self.camera_map)
+        unknown = sorted(set(mapped) - set(cameras))
+        if unknown:
+            raise ValueError(f"--camera-map names {unknown}, which the served policy does not read "
+                             f"(it reads {cameras})")  # fmt: skip
+        sensors = {c: mapped.get(c, c) for c in cameras}
+        missing = sorted(c for c, s in sensors.items() if s not in CAMERA_SENSORS)
+        if missing:
+            raise ValueError(f"the served policy reads cameras {missing}, which are no sensor camera "
+                             f"({sorted(CAMERA_SENSORS)}); map them with --camera-map POLICY=SENSOR")  # fmt: skip
+        return sensors
+
+
+def camera_map(pairs: tuple[str, ...]) -> dict[str, str]:
+    """POLICY=SENSOR pairs as a dict; a malformed or repeated pair is a ValueError naming it."""
+    out: dict[str, str] = {}
+    for pair in pairs:
+        policy, sep, sensor = pair.partition("=")
+        if not sep or not policy or not sensor:
+            raise ValueError(f"--camera-map: {pair!r} is not POLICY_CAMERA=SENSOR")
+        if policy in out:
+            raise ValueError(f"--camera-map: the policy camera {policy!r} is mapped twice")
+        out[policy] = sensor
+    return out
 
 
 @dataclass
@@ -87,8 +128,15 @@ class RobotSim:
         self.stats = {"episodes": 0, "successes": 0, "chunks": 0, "intervened_chunks": 0, "safety_stops": 0,
                       "acknowledged": 0, "duplicates": 0, "act_retries": 0, "post_retries": 0}  # fmt: skip
         self.info = self._retry(client.policy)
+        # a VLA's cameras rendered at its image size (policy camera -> sensor), and its prompt
+        self.sensors = cmd.sensors(list(self.info.get("cameras") or []))
+        self.prompt = bool(self.info.get("prompt_required"))
+        observed = {}
+        if self.sensors:
+            observed = {"obs_mode": "rgb", "cameras": tuple(dict.fromkeys(self.sensors.values())),
+                        "image_size": int(self.info["image_size"])}  # fmt: skip
         spec = EnvSpec(task=self.info["task"], control_mode=self.info["control_mode"],
-                       max_episode_steps=cmd.max_episode_steps, reward_mode="sparse")  # fmt: skip
+                       max_episode_steps=cmd.max_episode_steps, reward_mode="sparse", **observed)  # fmt: skip
         # a corrector acts in one control mode (PlugCharger's assumes the in-hand start of its 6-D mode)
         corrector_cls = CORRECTORS.get(spec.task)
         if corrector_cls is not None and corrector_cls.control_mode != spec.control_mode:
@@ -133,6 +181,12 @@ class RobotSim:
         self.pending.rows = []
 
     # -- control ----------------------------------------------------------------------------
+    def _frames(self, obs: dict) -> dict[str, np.ndarray] | None:
+        """The policy's cameras' frames of this observation ([H, W, 3] uint8 each), or None."""
+        if not self.sensors:
+            return None
+        return {camera: obs["images"][sensor][0].copy() for camera, sensor in self.sensors.items()}
+
     def _safe(self, action: np.ndarray) -> tuple[np.ndarray, bool]:
         """Clip to the controller's bounds; zero position deltas that push the tool out of the box.
         Returns (action, safety stop)."""
@@ -159,7 +213,9 @@ class RobotSim:
             if self.stop.requested:  # between chunks: the robot holds still
                 interrupted = True
                 break
-            out = self._retry(self.client.act, obs["state"][0], explore=cmd.explore, seed=int(self.rng.integers(2**62)))
+            frames, prompt = self._frames(obs), (str(obs["prompt"][0]) if self.prompt else None)
+            out = self._retry(self.client.act, obs["state"][0], explore=cmd.explore, seed=int(self.rng.integers(2**62)),
+                              images=frames, prompt=prompt)  # fmt: skip
             chunk = out.action.reshape(c, d)
             tick = max(tick, time.monotonic())  # after a stall, do not rush through a backlog of steps
             start = None  # the step at which the operator takes over inside this chunk
@@ -198,6 +254,7 @@ class RobotSim:
                 done=terminated or stopped, truncated=truncated, latent=out.latent.reshape(c, d),
                 latent_index=int(out.latent_index), intervention=start is not None,
                 policy_version=out.policy_version, transition_id=f"{cmd.run_name}/seed{seed}/chunk{k}",
+                images=frames, next_images=self._frames(obs), prompt=prompt,
             ))  # fmt: skip
             episode_rows.append(rows[-1])
             self.stats["chunks"] += 1

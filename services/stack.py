@@ -223,8 +223,13 @@ def up(cfg: StackUpConfig) -> dict:
                         "--redis-url", redis_url, *cfg.learner.to_argv()]  # fmt: skip
         _spawn("learner", learner_args, root, state)
         save()
-        inference_args = [*exe, "serve", "--run", cfg.run, "--port", str(inf_port), "--redis-url", redis_url,
-                          "--poll-s", "0.5"]  # fmt: skip
+        # from the checkpoint (a VLA's versions leave out its frozen VLM, which the server keeps),
+        # exploring as the learner does, then following the learner's versions
+        explore = ["--method", cfg.learner.method]
+        if cfg.learner.sigma is not None:
+            explore += ["--sigma", str(cfg.learner.sigma)]
+        inference_args = [*exe, "serve", "--checkpoint", cfg.checkpoint, "--run", cfg.run, *explore, "--port",
+                          str(inf_port), "--redis-url", redis_url, "--poll-s", "0.5"]  # fmt: skip
         _spawn("inference", inference_args, root, state)
         save()
 
