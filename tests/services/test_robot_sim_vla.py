@@ -5,7 +5,9 @@ acts with them and the task's prompt, and posts its chunks with the frames of bo
 from __future__ import annotations
 
 import json
+import time
 
+import httpx
 import numpy as np
 import pytest
 from test_inference_vla import CAMERAS, PROMPT, SIDE, C, S, served
@@ -13,6 +15,7 @@ from vla_checkpoints import tiny_vla_checkpoint
 
 from services.robot_sim import RobotSimConfig, run_robot_sim
 from services.store import ReplayBuffer
+from structrl.frozen_base import FROZEN_BASE
 from structrl.transitions import image_field, unpack_prompts
 
 STEPS = 3 * C  # three chunks
@@ -61,3 +64,35 @@ def test_camera_map_renders_a_sensor_for_a_policy_camera():
 def test_a_malformed_camera_map_is_one_line(pair):
     with pytest.raises(ValueError, match="is not POLICY_CAMERA=SENSOR"):
         RobotSimConfig(camera_map=(pair,))
+
+
+@pytest.mark.slow
+def test_the_stack_adapts_a_vla_from_robot_sim(tmp_path):
+    """`structrl stack up` with a tiny pi0 (no Prometheus): robot-sim acts through the server with
+    rendered frames; the AWAC learner trains on them and publishes versions that leave out the
+    frozen VLM; the server, started from the checkpoint, takes them; stack down leaves nothing."""
+    from services.awac_run import AWACOptions
+    from services.stack import StackUpConfig, _alive, down, status, up
+    from services.store import WeightStore, connect
+
+    ckpt = str(tiny_vla_checkpoint(tmp_path / "pi0", state_dim=S, cameras=CAMERAS))
+    d = tmp_path / "stack"
+    learner = AWACOptions(min_transitions=4, batch_size=4, critic_warmup=2, publish_every=2, utd=4.0)
+    state = up(StackUpConfig(checkpoint=ckpt, run="vla", dir=str(d), learner=learner, prometheus=False))
+    try:
+        url = state["inference_url"]
+        assert httpx.get(f"{url}/v1/policy").json()["cameras"] == list(CAMERAS)
+        result = run_robot_sim(RobotSimConfig(url=url, episodes=2, control_hz=0, intervention_rate=0,
+                                              max_episode_steps=STEPS, run_name="sim"))  # fmt: skip
+        assert result["acknowledged"] == 6
+        weights = WeightStore(connect(state["redis_url"]), "vla")
+        deadline = time.monotonic() + 120
+        while httpx.get(f"{url}/v1/policy").json()["version"] < 2:
+            assert time.monotonic() < deadline, (d / "logs" / "learner.log").read_text()[-2000:]
+            time.sleep(0.25)
+        _, tensors, config = weights.load()
+        assert FROZEN_BASE in config and not any(k.startswith("model.paligemma.") for k in tensors)
+    finally:
+        pids = dict(status(str(d)).get("pids", {}))
+        down(str(d))
+    assert pids and not any(_alive(p) for p in pids.values())
