@@ -1,11 +1,15 @@
 """`import-checkpoint`: a tiny pi0 / pi0.5 written in openpi's and in LeRobot's layout (the peers'
 tensor names from the table in tests/vla_checkpoints.py, their config and normalisation files)
-imports into a model with the source's outputs; the peers' normalisations are reproduced; bad
-input is one error line and nothing is written."""
+imports into a model with the source's outputs, from the library and from the command line (its
+sizes read from the tensors); the sizes read from the tensors of openpi's variants are the
+variants'; the peers' normalisations are reproduced; bad input is one error line and nothing is
+written."""
 
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from dataclasses import replace
 
 import numpy as np
@@ -13,14 +17,16 @@ import pytest
 import torch
 import tyro
 from safetensors.torch import save_file
-from vla_checkpoints import peer_tensors, write_tokenizer
+from vla_checkpoints import TINY_HEADS, TINY_IMPORT, peer_tensors, peer_vla_checkpoint, write_tokenizer
 
+from services.cli import main
 from services.import_checkpoint import ImportCheckpointConfig
 from structrl.checkpoint import load_checkpoint
 from structrl.models import Observation, build_model
 from structrl.models.vla import WordTokenizer, vla_preset, word_vocabulary
-from structrl.models.vla.config import TINY_EXPERT, TINY_VISION, TINY_VLM
-from structrl.models.vla.importer import ImportOptions, import_checkpoint
+from structrl.models.vla.config import GEMMA_2B, GEMMA_300M, SIGLIP_SO400M, TINY_EXPERT, TINY_VISION, TINY_VLM
+from structrl.models.vla.importer import GEMMA_VARIANTS, ImportOptions, import_checkpoint
+from structrl.models.vla.sizes import EXPERT_PREFIX, VLM_PREFIX, gemma_spec, vision_spec
 
 S, C, D, WIDTH = 9, 5, 7, 12  # state, chunk, action dims; the checkpoint's padded width
 INSTRUCTIONS = ("push the cube to the goal", "pick up the red cube and lift it")
@@ -174,6 +180,106 @@ def test_the_extra_vision_level_and_the_cli_flags(tmp_path):
                                                  "--chunk-size", "10"])  # fmt: skip
     assert (cfg.source, str(cfg.path), cfg.cameras, cfg.overrides) == ("lerobot", "ckpt/dir", ("a", "b"),
                                                                        {"chunk_size": 10})  # fmt: skip
+
+
+# ---------------------------------------------------------------------------- sizes from the tensors
+@pytest.mark.parametrize(("vlm", "expert"), [("gemma_2b", "gemma_300m"), ("dummy", "dummy")])
+def test_the_sizes_read_from_the_tensors_are_openpis_variants(vlm, expert):
+    """openpi's variants (gemma.get_config) and SigLIP So400m/14, built on the meta device: the
+    sizes read back from their tensors' shapes and the head counts are the variants' own, and the
+    tower's heads are So400m's without being given."""
+    vlm_spec, expert_spec = GEMMA_VARIANTS[vlm], GEMMA_VARIANTS[expert]
+    config = vla_preset("pi05", action_dim=D, state_dim=S, vlm=vlm_spec, expert=expert_spec, vocab_size=300,
+                        tokenizer=WordTokenizer(["push"]).spec())  # fmt: skip
+    with torch.device("meta"):
+        shapes = {k: v.shape for k, v in build_model("pi05", config).state_dict().items()}
+    assert gemma_spec(shapes, VLM_PREFIX, heads=vlm_spec.heads) == vlm_spec
+    assert gemma_spec(shapes, EXPERT_PREFIX, heads=expert_spec.heads) == expert_spec
+    assert vision_spec(shapes, heads=None) == SIGLIP_SO400M
+    assert (GEMMA_VARIANTS["gemma_2b"], GEMMA_VARIANTS["gemma_300m"]) == (GEMMA_2B, GEMMA_300M)
+
+
+@pytest.mark.parametrize(("layout", "family"), [("openpi", "pi0"), ("lerobot", "pi05")])
+def test_the_command_imports_a_tiny_checkpoint_with_its_sizes_from_the_tensors(tmp_path, capsys, layout, family):
+    """`structrl import-checkpoint` as the README gives it, on a tiny checkpoint whose config.json names
+    variants no peer defines: the sizes come from the tensors and --heads / --vision-heads, and the
+    import holds the source's weights bit for bit."""
+    cameras = ("base_0_rgb", "left_wrist_0_rgb") if layout == "openpi" else LEROBOT_CAMERAS
+    model = peer_vla_checkpoint(tmp_path / "peer", layout, family=family, cameras=cameras, state_dim=S)
+    (tmp_path / "paligemma").mkdir()  # --tokenizer: a tokenizer.json (openpi here) or a directory holding one
+    tokenizer = shutil.move(tmp_path / "peer" / "tokenizer.json", tmp_path / "paligemma" / "tokenizer.json")
+    args = ["import-checkpoint", "--from", layout, str(tmp_path / "peer"), "--out", str(tmp_path / "ours"),
+            "--tokenizer", str(tokenizer if layout == "openpi" else tmp_path / "paligemma"),
+            "--heads", str(TINY_HEADS["heads"]),
+            "--vision-heads", str(TINY_HEADS["vision_heads"]), "--task", "PushCube-v1"]  # fmt: skip
+    if layout == "openpi":  # openpi's files carry neither the token budget nor the cameras' names
+        args += ["--max-token-len", str(model.config.max_token_len), "--cameras", *cameras]
+    main(args)
+    assert f"to {tmp_path / 'ours'}" in capsys.readouterr().out
+    ckpt = load_checkpoint(tmp_path / "ours")
+    got, want = ckpt.model_config, model.config
+    assert (ckpt.family, ckpt.policy.task) == (family, "PushCube-v1")
+    assert (got.vision, got.vlm, got.expert) == (TINY_VISION, TINY_VLM, TINY_EXPERT)
+    assert (got.vocab_size, got.cameras, got.chunk_size, got.max_token_len) == (
+        want.vocab_size, want.cameras, want.chunk_size, want.max_token_len)  # fmt: skip
+    own = model.state_dict()
+    for name, t in ckpt.build_model().state_dict().items():
+        torch.testing.assert_close(t, own[name], rtol=0, atol=0, msg=name)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], r"the vision tower is not SigLIP So400m/14: .* give --vision-heads; .*paligemma_variant 'tiny_vlm' is not "
+             r"a known variant \(known: dummy, gemma_2b, .*\), so its sizes come from the tensors: the tensors give "
+             r"width 64, depth 2, MLP 128, query width 32 .* give --heads \(query heads per layer"),
+        (["--heads", "3", "--vision-heads", "2"], r"3 heads do not divide the tensors' sizes"),
+        (["--heads", "2"], r"the vision tower is not SigLIP So400m/14: the tensors give width 32, depth 2, MLP 64, "
+                           r"patch 16, image 64 px but not the number of heads: give --vision-heads"),
+        (["--heads", "2", "--vision-heads", "3"], r"3 vision heads do not divide the tower's width 32"),
+    ],
+)  # fmt: skip
+def test_sizes_the_tensors_do_not_give_are_asked_for_in_one_line(tmp_path, capsys, args, message):
+    peer_vla_checkpoint(tmp_path / "peer", "lerobot", family="pi0", cameras=LEROBOT_CAMERAS)
+    with pytest.raises(SystemExit) as exit_:
+        main(["import-checkpoint", "--from", "lerobot", str(tmp_path / "peer"), "--out", str(tmp_path / "ours"),
+              *args])  # fmt: skip
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and re.search(message, err), err
+    _nothing_written(tmp_path)
+
+
+def test_read_sizes_still_check_every_tensor(tmp_path):
+    """Sizes read from the first layer build the model every tensor is checked against: the last
+    layer of one stack gone, or a later layer of another shape, is named; a missing tensor the sizes
+    are read from is named too."""
+    model = peer_vla_checkpoint(tmp_path / "peer", "openpi", family="pi0", cameras=OPENPI_CAMERAS[:1])
+    expert = "paligemma_with_expert.gemma_expert.model.layers."
+    vlm = "paligemma_with_expert.paligemma.model.language_model.layers."
+    tensors = {k: v for k, v in peer_tensors(model, "openpi").items() if not k.startswith(expert + "1.")}
+    tensors[vlm + "1.mlp.up_proj.weight"] = torch.zeros(3, TINY_VLM.width)
+    save_file(tensors, str(tmp_path / "peer" / "model.safetensors"))
+    options = replace(TINY_IMPORT, overrides={"max_token_len": model.config.max_token_len})
+    with pytest.raises(ValueError) as err:
+        import_checkpoint("openpi", tmp_path / "peer", tmp_path / "ours", options=options)
+    assert "\n" not in str(err.value)
+    assert f"missing ['{expert}1.input_layernorm.weight', " in str(err.value)
+    assert f"{vlm}1.mlp.up_proj.weight [3, {TINY_VLM.width}] vs ours [{TINY_VLM.mlp_dim}, " in str(err.value)
+    del tensors[expert + "0.self_attn.q_proj.weight"]
+    save_file(tensors, str(tmp_path / "peer" / "model.safetensors"))
+    with pytest.raises(ValueError, match=rf"from the tensors: {expert}0.self_attn.q_proj.weight is missing$"):
+        import_checkpoint("openpi", tmp_path / "peer", tmp_path / "ours", options=options)
+    _nothing_written(tmp_path)
+
+
+def test_lerobots_image_resolution_must_be_the_towers(tmp_path):
+    peer_vla_checkpoint(tmp_path / "peer", "lerobot", family="pi05", cameras=LEROBOT_CAMERAS)
+    config = json.loads((tmp_path / "peer" / "config.json").read_text())
+    (tmp_path / "peer" / "config.json").write_text(json.dumps({**config, "image_resolution": [224, 224]}))
+    with pytest.raises(ValueError, match=r"image_resolution is 224 px, the vision tower's position embedding is for "
+                                         r"64 px"):  # fmt: skip
+        import_checkpoint("lerobot", tmp_path / "peer", tmp_path / "ours", options=TINY_IMPORT)
+    _nothing_written(tmp_path)
 
 
 # ---------------------------------------------------------------------------- normalisation

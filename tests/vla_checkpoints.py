@@ -55,7 +55,12 @@ PEER_PREFIXES = {
     "paligemma.language_model.": "paligemma_with_expert.paligemma.model.language_model.",
     "expert.": "paligemma_with_expert.gemma_expert.model.",
 }
-TINY_IMPORT = ImportOptions(variants={"gemma_2b": TINY_VLM, "gemma_300m": TINY_EXPERT}, vision=TINY_VISION)
+# the variant names the tiny peer checkpoints' config.json give: names no peer defines, so the
+# importer reads the sizes from the tensors and takes the head counts (`TINY_HEADS`) as given
+TINY_VARIANTS = {"paligemma_variant": "tiny_vlm", "action_expert_variant": "tiny_expert"}
+TINY_HEADS = {"heads": TINY_VLM.heads, "vision_heads": TINY_VISION.heads}
+TINY_IMPORT = ImportOptions(**TINY_HEADS)
+assert TINY_EXPERT.heads == TINY_VLM.heads  # one --heads for both stacks
 
 
 def peer_tensors(model, layout: str) -> dict[str, torch.Tensor]:
@@ -114,16 +119,15 @@ def peer_vla_checkpoint(
     save_file(peer_tensors(model, layout), str(path / "model.safetensors"))
     if layout == "openpi":
         (path / "config.json").write_text(json.dumps({"action_dim": padded, "action_horizon": chunk_size,
-                                                      "paligemma_variant": "gemma_2b",
-                                                      "action_expert_variant": "gemma_300m"}))  # fmt: skip
+                                                      **TINY_VARIANTS}))  # fmt: skip
         (path / "assets" / "robot").mkdir(parents=True)
         norm = {k: {s: v.tolist() for s, v in d.items()} for k, d in stats.items()}
         (path / "assets" / "robot" / "norm_stats.json").write_text(json.dumps({"norm_stats": norm}))
     else:
         images = {f"observation.images.{c}": {"type": "VISUAL", "shape": [3, 64, 64]} for c in cameras}
         (path / "config.json").write_text(json.dumps({
-            "type": family, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m",
-            "chunk_size": chunk_size, "max_state_dim": padded, "max_action_dim": padded,
+            "type": family, **TINY_VARIANTS, "chunk_size": chunk_size, "max_state_dim": padded,
+            "max_action_dim": padded,
             "tokenizer_max_length": config.max_token_len, "image_resolution": [64, 64], "num_inference_steps": 4,
             "input_features": {**images, "observation.state": {"type": "STATE", "shape": [state_dim]}},
             "output_features": {"action": {"type": "ACTION", "shape": [D]}},

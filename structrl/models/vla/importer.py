@@ -4,7 +4,9 @@
 normalisation statistics and writes this project's checkpoint (`structrl.checkpoint`, family
 "pi0" or "pi05") with the tokenizer copied beside it. Nothing is downloaded: the tokenizer is a
 local `tokenizer.json` (the checkpoint's, or the one given), and the sizes come from a table of
-the peers' variant names (`GEMMA_VARIANTS`), checked tensor by tensor against our model.
+the peers' variant names (`GEMMA_VARIANTS`) or, for a variant the table lacks, from the tensors'
+shapes and the given head counts (`structrl.models.vla.sizes`); either way they build a model
+that every tensor is checked against.
 
 Where the layout comes from (the public sources, read for their facts; none of their code here):
 - openpi, commit 15a9616 (2026-06-15): `src/openpi/models_pytorch/pi0_pytorch.py` (`PI0Pytorch`:
@@ -77,11 +79,14 @@ from structrl.data.normalize import NormStats
 from structrl.models.registry import build_model
 from structrl.models.vla.config import GEMMA_2B, GEMMA_300M, SIGLIP_SO400M, GemmaSpec, Pi0Config, VisionSpec
 from structrl.models.vla.prompt import JsonTokenizer
+from structrl.models.vla.sizes import EXPERT_PREFIX, VLM_PREFIX, SizeError, gemma_spec, vision_spec
 
 PEERS = ("openpi", "lerobot")
 DTYPES = {"keep": None, "float32": torch.float32, "bfloat16": torch.bfloat16}
-# openpi's `gemma.get_config` names (the "_lora" variants have the same tensors in the PyTorch port)
+# openpi's `gemma.get_config` names (the "_lora" variants have the same tensors in the PyTorch port;
+# LeRobot accepts gemma_2b and gemma_300m only)
 GEMMA_VARIANTS: Mapping[str, GemmaSpec] = {
+    "dummy": GemmaSpec(width=64, depth=4, mlp_dim=128, heads=8, kv_heads=1, head_dim=16),
     "gemma_2b": GEMMA_2B,
     "gemma_2b_lora": GEMMA_2B,
     "gemma_300m": GEMMA_300M,
@@ -120,7 +125,10 @@ class ImportOptions:
     `cameras`: camera names in prefix order (None: openpi's three, or LeRobot's image features);
     `asset_id`: which `assets/<id>/norm_stats.json` of an openpi checkpoint (None: the only one);
     `overrides`: `Pi0Config` fields set last (e.g. chunk_size, max_token_len, action_dim);
-    `variants` / `vision`: the sizes behind the peer's variant names and of its vision tower.
+    `variants`: the sizes behind the peer's variant names (a name not in it: the sizes from the
+    tensors, with `heads` query heads in both Gemma stacks, which the shapes do not give);
+    `vision`: the vision tower's sizes (None: from the tensors, SigLIP So400m/14's heads when the
+    other sizes are its, else `vision_heads`).
     """
 
     family: str | None = None
@@ -129,11 +137,16 @@ class ImportOptions:
     asset_id: str | None = None
     overrides: Mapping[str, Any] = field(default_factory=dict)
     variants: Mapping[str, GemmaSpec] = field(default_factory=lambda: dict(GEMMA_VARIANTS))
-    vision: VisionSpec = SIGLIP_SO400M
+    vision: VisionSpec | None = None
+    heads: int | None = None
+    vision_heads: int | None = None
 
     def __post_init__(self) -> None:
         if self.family not in (None, "pi0", "pi05"):
             raise ValueError(f"family must be pi0 or pi05, got {self.family!r}")
+        for name in ("heads", "vision_heads"):
+            if getattr(self, name) is not None and getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass
@@ -251,18 +264,74 @@ def find_tokenizer(given: Path | None, checkpoint: Path) -> Path:
     raise ValueError(f"no tokenizer.json in {where}{hint}")
 
 
-def _sizes(variants: Mapping[str, GemmaSpec], cfg: Mapping[str, Any], path: Path) -> dict[str, GemmaSpec]:
-    """The VLM's and the expert's sizes from the peer config's variant names (openpi's defaults)."""
+def our_shapes(tensors: Mapping[str, torch.Tensor], prefix: str) -> dict[str, torch.Size]:
+    """The shapes of the peer's tensors that have one of our names, under it."""
     out = {}
-    for ours, key, default in (
-        ("vlm", "paligemma_variant", "gemma_2b"),
-        ("expert", "action_expert_variant", "gemma_300m"),
+    for name, t in tensors.items():
+        ours = _our_name(name[len(prefix) :]) if name.startswith(prefix) else None
+        if ours is not None:
+            out[ours] = t.shape
+    return out
+
+
+def _sizes(options: ImportOptions, cfg: Mapping[str, Any], path: Path, shapes, prefix: str, *, resolution):
+    """`Pi0Config`'s vision, vlm and expert: `_vision`'s and `_gemma`'s, every size that cannot be
+    found named in one error."""
+    out, errors = {}, []
+    try:
+        out["vision"] = _vision(options, shapes, prefix, resolution, path)
+    except ValueError as e:
+        errors.append(str(e))
+    try:
+        out.update(_gemma(options, cfg, path, shapes, prefix))
+    except ValueError as e:
+        errors.append(str(e))
+    if errors:
+        raise ValueError("; ".join(errors))
+    return out
+
+
+def _gemma(options: ImportOptions, cfg: Mapping[str, Any], path: Path, shapes, prefix: str) -> dict[str, GemmaSpec]:
+    """The VLM's and the expert's sizes: a known variant name's (openpi's defaults when the config
+    has none), or the tensors' with `options.heads` for a name the table lacks."""
+    out, read = {}, []
+    for ours, key, default, stack in (
+        ("vlm", "paligemma_variant", "gemma_2b", VLM_PREFIX),
+        ("expert", "action_expert_variant", "gemma_300m", EXPERT_PREFIX),
     ):
         name = cfg.get(key, default)
-        if name not in variants:
-            raise ValueError(f"{path}/config.json {key} {name!r} is not a known variant; known: {sorted(variants)}")
-        out[ours] = variants[name]
-    return out
+        if name in options.variants:
+            out[ours] = options.variants[name]
+            continue
+        try:
+            out[ours] = gemma_spec(shapes, stack, heads=options.heads, name_of=lambda n: peer_name(n, prefix))
+        except SizeError as e:
+            hint = ": give --heads (query heads per layer, the same in both stacks)" if options.heads is None else ""
+            raise ValueError(f"{path}/config.json {key} {name!r} is not a known variant (known: "
+                             f"{', '.join(sorted(options.variants))}), so its sizes come from the tensors: "
+                             f"{e}{hint}") from None  # fmt: skip
+        read.append(ours)
+    # the stacks attend jointly, so they have one depth: a stack whose last layers are gone is read
+    # at the other's depth, and its absent layers are then named as missing tensors
+    deepest = max(spec.depth for spec in out.values())
+    return {k: replace(v, depth=deepest) if k in read else v for k, v in out.items()}
+
+
+def _vision(options: ImportOptions, shapes, prefix: str, resolution: int | None, path: Path) -> VisionSpec:
+    """The vision tower: `options.vision` (at LeRobot's `image_resolution`), or the tensors'."""
+    if options.vision is not None:
+        return options.vision if resolution is None else replace(options.vision, image_size=resolution)
+    try:
+        spec = vision_spec(shapes, heads=options.vision_heads, name_of=lambda n: peer_name(n, prefix))
+    except SizeError as e:
+        if e.missing:  # So400m's: the strict check then names every tensor missing
+            return SIGLIP_SO400M if resolution is None else replace(SIGLIP_SO400M, image_size=resolution)
+        hint = ": give --vision-heads" if options.vision_heads is None else ""
+        raise ValueError(f"{path}: {e}{hint}") from None
+    if resolution is not None and spec.image_size != resolution:
+        raise ValueError(f"{path}/config.json image_resolution is {resolution} px, the vision tower's position "
+                         f"embedding is for {spec.image_size} px")  # fmt: skip
+    return spec
 
 
 def _vec(stats: Mapping[str, Any], key: str, dim: int, where: str) -> np.ndarray:
@@ -310,12 +379,12 @@ def read_openpi(path: Path, options: ImportOptions) -> PeerCheckpoint:
                        openpi=True)  # fmt: skip
     act = _to_mean_std(mode, norm["actions"], dims["action_dim"], f"{stats_file}: norm_stats.actions",
                        eps=OPENPI_EPS, openpi=True)  # fmt: skip
+    shapes = our_shapes(tensors, "")
     fields = {
         "pi05": family == "pi05",
         "chunk_size": int(cfg.get("action_horizon", 50)),
         "cameras": options.cameras or OPENPI_CAMERAS,
-        "vision": options.vision,
-        **_sizes(options.variants, cfg, path),
+        **_sizes(options, cfg, path, shapes, "", resolution=None),
         "max_token_len": 200 if family == "pi05" else 48,  # openpi Pi0Config.__post_init__
         "padded_action_dim": padded,
         "max_state_dim": padded,  # openpi pads the state to the action width (PadStatesAndActions)
@@ -363,12 +432,12 @@ def read_lerobot(path: Path, options: ImportOptions) -> PeerCheckpoint:
     if len(resolution) != 2 or resolution[0] != resolution[1]:
         raise ValueError(f"{path}/config.json image_resolution must be square, got {resolution}")
     stats = _lerobot_stats(path, dims)
+    shapes = our_shapes(tensors, "model.")
     fields = {
         "pi05": family == "pi05",
         "chunk_size": int(cfg.get("chunk_size", 50)),
         "cameras": options.cameras or cameras,
-        "vision": replace(options.vision, image_size=int(resolution[0])),
-        **_sizes(options.variants, cfg, path),
+        **_sizes(options, cfg, path, shapes, "model.", resolution=int(resolution[0])),
         "max_token_len": int(cfg.get("tokenizer_max_length", 200 if family == "pi05" else 48)),
         "padded_action_dim": int(cfg.get("max_action_dim", 32)),
         "max_state_dim": int(cfg.get("max_state_dim", 32)),
