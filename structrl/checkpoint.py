@@ -10,7 +10,9 @@ A checkpoint is a directory, written atomically:
   stats.json             NormStats
   train_state.safetensors + train_state.json   optional: optimiser tensors / scalars, RNG state
   tokenizer/tokenizer.json   a VLA whose prompt tokenizer is a tokenizer.json file: its copy, which
-                         the config names by this relative path (the checkpoint moves as one folder)
+                         the config names by this relative path (the checkpoint moves as one folder;
+                         an older checkpoint's config names the file it was written with by an
+                         absolute path, and its copy here is read once that file is gone)
 Nothing here is pickled: optimiser state is flattened into tensors and JSON scalars.
 
 The model is built through the model registry (`structrl.models.registry`) from the family and
@@ -30,7 +32,7 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 
-from structrl.data.io import atomic_dir
+from structrl.data.io import atomic_dir, sha256_file
 from structrl.data.normalize import NormStats
 from structrl.models.base import FlowModel
 from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of, model_config
@@ -264,10 +266,9 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     if version not in READABLE_FORMATS:
         raise CheckpointError(f"checkpoint {path} has format {version!r}, expected one of {READABLE_FORMATS}")
     family = config.get("family", DEFAULT_FAMILY)
-    tokenizer = _tokenizer_file(config.get("model"))
-    if tokenizer is not None and not Path(tokenizer).is_absolute():  # the checkpoint's own copy
+    if _tokenizer_file(config.get("model")) is not None:
         spec = config["model"]["tokenizer"]
-        config["model"] = {**config["model"], "tokenizer": {**spec, "path": str((path / tokenizer).resolve())}}
+        config["model"] = {**config["model"], "tokenizer": {**spec, "path": _find_tokenizer(path, spec)}}
     try:
         cfg = model_config(family, config["model"])
         policy = PolicyConfig(**config["policy"])
@@ -288,6 +289,28 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         extra_weights=extra_weights,
         path=path,
     )
+
+
+def _find_tokenizer(path: Path, spec: dict) -> str:
+    """The tokenizer.json file a checkpoint's config names, as an absolute path: its own copy (named
+    relative to the checkpoint), or the absolute path an older checkpoint recorded, or, when that
+    file is gone, the copy in `TOKENIZER_COPY` if it is the recorded file (its sha256)."""
+    named = Path(spec["path"])
+    if not named.is_absolute():
+        own = path / named
+        if not own.is_file():
+            raise CheckpointError(f"checkpoint {path}: its tokenizer {own} is not a file")
+        return str(own.resolve())
+    if named.is_file():
+        return str(named)
+    copy = path / TOKENIZER_COPY
+    if not copy.is_file():
+        raise CheckpointError(f"checkpoint {path}: its tokenizer {named} is not a file, and it carries no copy "
+                              f"({copy})")  # fmt: skip
+    if spec.get("sha256") not in (None, sha256_file(copy)):
+        raise CheckpointError(f"checkpoint {path}: its tokenizer {named} is not a file, and its copy {copy} is not "
+                              "the file it recorded (sha256)")  # fmt: skip
+    return str(copy.resolve())
 
 
 def load_task_checkpoint(path: str | Path, task: str | None) -> Checkpoint:

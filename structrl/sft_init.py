@@ -30,11 +30,9 @@ checkpoint is a policy, and PPO starts new heads from it.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import TYPE_CHECKING
 
 from structrl.checkpoint import Checkpoint, find_latest, load_checkpoint, resolve_checkpoint
-from structrl.data.io import sha256_file
 from structrl.models.vla import Pi0Config
 
 if TYPE_CHECKING:
@@ -116,19 +114,6 @@ def camera_names(init: InitCheckpoint, demo_cameras: tuple[str, ...], camera_map
     return {t: theirs[t] for t in own}
 
 
-def _tokenizer_spec(init: InitCheckpoint) -> dict:
-    """The checkpoint's tokenizer spec; a tokenizer.json that moved with an imported checkpoint
-    (its recorded absolute path gone, its copy in <checkpoint>/tokenizer/) is found there."""
-    spec = dict(init.config.tokenizer)
-    if spec.get("kind") != "tokenizer_json" or Path(spec.get("path", "")).is_file():
-        return spec
-    moved = Path(init.ckpt.path) / "tokenizer" / "tokenizer.json"
-    if moved.is_file() and spec.get("sha256") in (None, sha256_file(moved)):
-        return {**spec, "path": str(moved.resolve())}
-    raise ValueError(f"{init.flag}: its tokenizer {spec.get('path')} is not a file (model.tokenizer.path in its "
-                     "config.json names the tokenizer.json it was written with)")  # fmt: skip
-
-
 def model_config_from(cfg: SFTConfig, data: SFTData, init: InitCheckpoint, groups: dict) -> Pi0Config:
     """The checkpoint's config for the demos (see the module docstring): its sizes, widths, image
     size, chunk and tokenizer; the demos' dims, action groups and camera names; the run's freeze."""
@@ -150,5 +135,4 @@ def model_config_from(cfg: SFTConfig, data: SFTData, init: InitCheckpoint, group
                              f"{getattr(base, width_name)}")  # fmt: skip
     cameras = camera_names(init, data.cameras, parse_camera_map(cfg.camera_map))
     return replace(base, action_dim=data.action_dim, state_dim=data.state_dim, groups=groups,
-                   cameras=tuple(cameras.values()), freeze_vlm=not cfg.train_vlm,
-                   tokenizer=_tokenizer_spec(init))  # fmt: skip
+                   cameras=tuple(cameras.values()), freeze_vlm=not cfg.train_vlm)  # fmt: skip

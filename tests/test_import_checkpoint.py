@@ -134,6 +134,37 @@ def test_a_checkpoint_carries_its_tokenizer_and_loads_after_a_move(tmp_path):
     assert rebuilt.tokenizer.encode(INSTRUCTIONS[0]) == expected and len(expected) > 1
 
 
+def test_an_older_checkpoint_whose_recorded_tokenizer_is_gone_loads_its_copy(tmp_path):
+    """A checkpoint written when the config named its tokenizer.json by an absolute path: once that
+    file is gone, load_checkpoint (eval, train, serve, sft) reads the copy in tokenizer/; with no
+    copy, or a copy of another file, it is one error line naming the path."""
+    from structrl.checkpoint import CheckpointError
+
+    _, peer, _ = write_peer(tmp_path, "lerobot", "pi0")
+    out = import_checkpoint("lerobot", peer, tmp_path / "ours", options=TINY)
+    config = json.loads((out / "config.json").read_text())
+    gone = tmp_path / "was" / "paligemma" / "tokenizer.json"
+    config["model"]["tokenizer"]["path"] = str(gone)
+    (out / "config.json").write_text(json.dumps(config))
+    ckpt = load_checkpoint(out)
+    assert ckpt.model_config.tokenizer["path"] == str((out / "tokenizer" / "tokenizer.json").resolve())
+    assert ckpt.build_model().tokenizer.encode(INSTRUCTIONS[0]) == WordTokenizer(
+        word_vocabulary(INSTRUCTIONS, pi05=False)).encode(INSTRUCTIONS[0])  # fmt: skip
+    gone.parent.mkdir(parents=True)  # while the recorded file is there, it is the one read
+    shutil.copyfile(out / "tokenizer" / "tokenizer.json", gone)
+    assert load_checkpoint(out).model_config.tokenizer["path"] == str(gone)
+    gone.unlink()
+    (out / "tokenizer" / "tokenizer.json").write_text("{}")
+    with pytest.raises(CheckpointError, match=rf"its tokenizer {gone} is not a file, and its copy .* is not the "
+                                              r"file it recorded \(sha256\)$"):  # fmt: skip
+        load_checkpoint(out)
+    (out / "tokenizer" / "tokenizer.json").unlink()
+    with pytest.raises(CheckpointError) as err:
+        load_checkpoint(out)
+    assert str(err.value) == (f"checkpoint {out}: its tokenizer {gone} is not a file, and it carries no copy "
+                              f"({out / 'tokenizer' / 'tokenizer.json'})")  # fmt: skip
+
+
 @pytest.mark.parametrize("layout", ["openpi", "lerobot"])
 @pytest.mark.parametrize("family", ["pi0", "pi05"])
 def test_a_peer_checkpoint_imports_to_a_model_with_the_source_outputs(tmp_path, layout, family):
