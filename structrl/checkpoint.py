@@ -251,7 +251,10 @@ def is_checkpoint(path: str | Path) -> bool:
     return (resolve_checkpoint(path) / "config.json").is_file()
 
 
-def load_checkpoint(path: str | Path) -> Checkpoint:
+def load_checkpoint(path: str | Path, *, tensors: bool = True) -> Checkpoint:
+    """The checkpoint at `path` (a directory or a `latest` pointer), checked. `tensors=False` reads
+    its config, policy and statistics but not its tensors (`weights` and `extra_weights` are then
+    empty): for a caller that may never need them, or needs them only for a moment."""
     path = resolve_checkpoint(path)
     if not path.is_dir():
         raise CheckpointError(f"checkpoint not found: {path}")
@@ -274,9 +277,12 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         policy = PolicyConfig(**config["policy"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"checkpoint {path} has an invalid config: {e}") from None
-    weights = _read_tensors(path / "model.safetensors")
-    extra_weights = _read_tensors(path / "extra.safetensors") if (path / "extra.safetensors").exists() else {}
-    if version == 1:
+    weights, extra_weights = {}, {}
+    if tensors:
+        weights = _read_tensors(path / "model.safetensors")
+        if (path / "extra.safetensors").exists():
+            extra_weights = _read_tensors(path / "extra.safetensors")
+    if version == 1 and tensors:
         weights, extra_weights = _split_format1(family, cfg, weights)
     return Checkpoint(
         family=family,

@@ -16,7 +16,9 @@ the checkpoint records each task's statistics (`Checkpoint.for_task`).
 `--init-from CKPT` starts a VLA from an existing pi0 / pi0.5 checkpoint instead of a preset's
 random weights (an imported openpi / LeRobot one, or one of our SFT / PPO checkpoints): the model
 is the checkpoint's family and config met with the demos' widths (`structrl.sft_init`), loaded
-with its weights strictly. A run's own latest checkpoint (resuming) takes precedence over it.
+with its weights strictly. A run's own latest checkpoint (resuming) takes precedence over it;
+the init's weights are then not read, and otherwise they are held only while they are copied
+into the model.
 """
 
 from __future__ import annotations
@@ -321,18 +323,41 @@ class PairSampler:
                            prompt=[str(p) for p in self.prompts[rows]])  # fmt: skip
 
 
-def build_sft_model(cfg: SFTConfig, data: SFTData, init: InitCheckpoint | None = None) -> FlowModel:
+def build_sft_model(
+    cfg: SFTConfig, data: SFTData, init: InitCheckpoint | None = None, *, init_weights: bool = True
+) -> FlowModel:
     """The model SFT trains: a preset's (seeded random weights) or, with `init`, the checkpoint's
-    family and config for the data, with the checkpoint's weights loaded strictly. Every task's
-    instruction is checked against its tokenizer and token budget."""
+    family and config for the data, with the checkpoint's weights loaded strictly (read from its
+    file here and dropped once copied; `init_weights=False`: not read, for a run whose own
+    checkpoint overwrites them). Every task's instruction is checked against its tokenizer and
+    token budget."""
     family = init.family if init is not None else cfg.family
     config = model_config(cfg, data, init)
     torch.manual_seed(cfg.seed)
     model = build_model(family, config)
-    if init is not None:
-        load_weights_strict(model, init.ckpt.weights, source=str(init.ckpt.path))
+    if init is not None and init_weights:
+        load_weights_strict(model, init.read_weights(), source=str(init.ckpt.path))
     check_prompts(model, data)
     return model
+
+
+def _resume(latest: Path, model: FlowModel, optimizer: torch.optim.Optimizer, generator: torch.Generator) -> int:
+    """Load the run's own latest checkpoint into the model, the optimiser and the generator and
+    return its step; its tensors are the model's once this returns (nothing else holds them)."""
+    ckpt = load_checkpoint(latest)
+    family = family_of(model)
+    if ckpt.family != family or not same_model(ckpt.model_config, model.config):
+        raise CheckpointError(
+            f"cannot resume from {latest}: its model config {ckpt.family} {ckpt.model_config} differs from "
+            f"this run's {family} {model.config}"
+        )
+    load_weights_strict(model, ckpt.weights, source=str(latest))
+    state = load_train_state(latest)
+    if state is not None:
+        tensors, scalars = state
+        restore_optimizer(optimizer, tensors, scalars["optimizer"], "opt/")
+        generator.set_state(tensors[GENERATOR])
+    return ckpt.step
 
 
 def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None = None) -> Path:
@@ -341,8 +366,9 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     (resuming) takes precedence over `cfg.init_from`, which must still agree with it."""
     init = load_init(cfg)
     data = load_sft_data(cfg, chunk_size=init.config.chunk_size if init is not None else None)
-    model = build_sft_model(cfg, data, init)
-    family, model_cfg = family_of(model), model.config
+    latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
+    model = build_sft_model(cfg, data, init, init_weights=latest is None)  # a resume overwrites them
+    model_cfg = model.config
     primary = data.tasks[0]
     steps_t = cfg.denoise_steps or (init.ckpt.policy.denoise_steps if init is not None else DEFAULT_DENOISE_STEPS)
     policy_cfg = PolicyConfig(task=primary.task, control_mode=data.control_mode, denoise_steps=steps_t,
@@ -358,21 +384,8 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
         record["sft"]["policy"] = None  # the model is the checkpoint's, not a preset's
         record["init_from"] = init.record(dict(zip(model_cfg.cameras, init.config.cameras, strict=True)))
 
-    latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
     if latest is not None:
-        ckpt = load_checkpoint(latest)
-        if ckpt.family != family or not same_model(ckpt.model_config, model_cfg):
-            raise CheckpointError(
-                f"cannot resume from {latest}: its model config {ckpt.family} {ckpt.model_config} differs from "
-                f"this run's {family} {model_cfg}"
-            )
-        load_weights_strict(model, ckpt.weights, source=str(latest))
-        state = load_train_state(latest)
-        if state is not None:
-            tensors, scalars = state
-            restore_optimizer(optimizer, tensors, scalars["optimizer"], "opt/")
-            generator.set_state(tensors[GENERATOR])
-        step = ckpt.step
+        step = _resume(latest, model, optimizer, generator)
 
     def save(at: int) -> Path:
         tensors, opt_scalars = optimizer_tensors(optimizer, "opt/")

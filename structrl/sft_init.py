@@ -36,6 +36,8 @@ from structrl.checkpoint import Checkpoint, find_latest, load_checkpoint, resolv
 from structrl.models.vla import Pi0Config
 
 if TYPE_CHECKING:
+    import torch
+
     from structrl.sft import SFTConfig, SFTData
 
 VLA_FAMILIES = ("pi0", "pi05")
@@ -45,7 +47,7 @@ VLA_FAMILIES = ("pi0", "pi05")
 class InitCheckpoint:
     """The checkpoint SFT starts from, and how the demos' cameras meet its cameras."""
 
-    ckpt: Checkpoint
+    ckpt: Checkpoint  # its config, policy and statistics: `load_init` reads no tensors
     flag: str  # "--init-from <path>", as errors name it
 
     @property
@@ -55,6 +57,12 @@ class InitCheckpoint:
     @property
     def config(self) -> Pi0Config:
         return self.ckpt.model_config
+
+    def read_weights(self) -> dict[str, torch.Tensor]:
+        """The checkpoint's model tensors, read from its file now. A run that resumes never calls
+        this (its own checkpoint overwrites every weight), and one that starts from them holds
+        them only while they are copied into the model (about 12 GB at openpi's size)."""
+        return load_checkpoint(self.ckpt.path).weights
 
     def record(self, camera_map: dict[str, str]) -> dict:
         """What the SFT checkpoint records of where it started (`extra.init_from`; camera_map:
@@ -86,7 +94,7 @@ def load_init(cfg: SFTConfig) -> InitCheckpoint | None:
     path = resolve_checkpoint(cfg.init_from)
     if path.is_dir() and not (path / "config.json").is_file():
         path = find_latest(path) or path  # a run's checkpoints/ directory
-    ckpt = load_checkpoint(path)
+    ckpt = load_checkpoint(path, tensors=False)
     flag = f"--init-from {cfg.init_from}"
     if ckpt.family not in VLA_FAMILIES:
         raise ValueError(f"{flag} is a {ckpt.family} checkpoint; --init-from starts a pi0 / pi0.5 "

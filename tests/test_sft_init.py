@@ -134,18 +134,38 @@ def test_train_vlm_trains_the_vlm_of_the_checkpoint(setup, tmp_path):
 
 
 def test_a_resumed_run_continues_from_its_own_checkpoint_not_the_init(setup, tmp_path):
+    """Resuming loads the run's own checkpoint and never reads the init's weights: with the init's
+    model.safetensors made unreadable after the first run, the run resumes to the weights of one
+    that was never interrupted, while a new run from that init fails on the file."""
     imported, demos = setup
     straight = load_checkpoint(train_sft(_cfg(imported, demos, tmp_path / "a")))
 
-    interrupted_sft(_cfg(imported, demos, tmp_path / "b"), at_step=3)
+    init = shutil.copytree(imported, tmp_path / "init")
+    interrupted_sft(_cfg(init, demos, tmp_path / "b"), at_step=3)
     assert find_latest(tmp_path / "b" / "checkpoints").name == "step_00000002"
-    resumed = load_checkpoint(train_sft(_cfg(imported, demos, tmp_path / "b")))
+    (init / "model.safetensors").write_bytes(b"not safetensors")
+    resumed = load_checkpoint(train_sft(_cfg(init, demos, tmp_path / "b")))
     assert resumed.step == straight.step == 4
     for k, v in straight.weights.items():
         torch.testing.assert_close(resumed.weights[k], v, rtol=0, atol=0, msg=k)
+    with pytest.raises(ValueError, match=r"model.safetensors cannot be read"):
+        train_sft(_cfg(init, demos, tmp_path / "c"))
     # a run of another config in that directory is not resumed into
     with pytest.raises(ValueError, match="cannot resume from"):
         train_sft(_cfg(imported, demos, tmp_path / "b", steps=6, train_vlm=True))
+
+
+def test_the_init_holds_no_tensors_once_they_are_in_the_model(setup, tmp_path):
+    """`load_init` reads the checkpoint's config only; its weights are read when the model is
+    built and are the model's alone afterwards (the init keeps no reference to them)."""
+    imported, demos = setup
+    cfg = _cfg(imported, demos, tmp_path / "out")
+    init = load_init(cfg)
+    assert not init.ckpt.weights and not init.ckpt.extra_weights
+    model = build_sft_model(cfg, load_sft_data(cfg, chunk_size=init.config.chunk_size), init)
+    assert not init.ckpt.weights
+    for k, v in load_checkpoint(imported).weights.items():
+        assert torch.equal(model.state_dict()[k], v), k
 
 
 def test_our_own_sft_and_agent_checkpoints_start_a_run(tmp_path):
