@@ -1,29 +1,27 @@
 """Named presets for `structrl train`: the base noise level of its methods, and tasks.
 
-The methods themselves are the exploration registry's (`structrl.exploration.METHODS`).
+The methods themselves are the exploration registry's (`structrl.exploration.METHODS`); the
+default noise level is `structrl.exploration.default_sigma` of the policy's action statistics
+(0.2 for z-scored actions, 0.05 in controller units), re-exported here with its two values.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from structrl.agent import ExplorationSpec
+from structrl.agent import ExplorationSpec, saved_exploration
+from structrl.checkpoint import Checkpoint
 from structrl.data.normalize import NormStats
-from structrl.exploration import CONSISTENCY_VARIANTS, METHODS, action_space_methods
+from structrl.exploration import (
+    CONSISTENCY_VARIANTS,
+    METHODS,
+    SIGMA_CONTROLLER_UNITS,
+    SIGMA_NORMALISED,
+    action_space_methods,
+    default_sigma,
+)
 
-# The base noise level when none is given. It is in the policy's action space, so it depends on how
-# the checkpoint normalises actions (the in-chain methods ignore it and use their own scales):
-# - z-scored actions (`structrl sft`'s default): units of each dimension's demo spread, as in the
-#   paper's normalised VLA action spaces; 0.2 is the paper's ManiSkill setting;
-# - controller units (`--action-norm none`): 0.05, about the demos' own per-dimension spread in
-#   position and 1-8x it in rotation on PushCube (docs/RESULTS.md, "Noise in the demos' units").
-SIGMA_NORMALISED = 0.2
-SIGMA_CONTROLLER_UNITS = 0.05
-
-
-def default_sigma(stats: NormStats | None) -> float:
-    """The base noise level for a policy whose action statistics are `stats` (None: controller units)."""
-    return SIGMA_NORMALISED if stats is not None and stats.actions_normalised else SIGMA_CONTROLLER_UNITS
+DEFAULT_METHOD: str = ExplorationSpec.method  # "structrl": the method a command explores with when none is named
 
 
 @dataclass(frozen=True)
@@ -68,3 +66,26 @@ def method(
             )
         overrides = tuple(CONSISTENCY_VARIANTS[consistency].items())
     return ExplorationSpec(name, default_sigma(stats) if sigma is None else sigma, overrides, denoise_steps)
+
+
+def checkpoint_exploration(ckpt: Checkpoint, name: str | None = None, sigma: float | None = None) -> ExplorationSpec:
+    """The exploration a command runs `ckpt` with (`ckpt` as the policy of its task, so that the
+    default noise level is read from that task's statistics). The exploration the checkpoint saved
+    (a trained run's scales, for which its noise heads were trained) when `name` is None or that
+    method and no `sigma` is given; else `method(name or DEFAULT_METHOD, sigma, stats=ckpt.stats)`."""
+    saved = saved_exploration(ckpt)
+    if saved is not None and sigma is None and name in (None, saved.method):
+        return saved
+    return method(name or DEFAULT_METHOD, sigma, stats=ckpt.stats)
+
+
+__all__ = [
+    "DEFAULT_METHOD",
+    "SIGMA_CONTROLLER_UNITS",
+    "SIGMA_NORMALISED",
+    "TASKS",
+    "TaskPreset",
+    "checkpoint_exploration",
+    "default_sigma",
+    "method",
+]

@@ -32,7 +32,7 @@ from structrl.checkpoint import (
     save_checkpoint,
 )
 from structrl.data.normalize import NormStats
-from structrl.exploration import ExplorationScheme, Sampled, make_scheme
+from structrl.exploration import SIGMA_NORMALISED, ExplorationScheme, Sampled, default_sigma, make_scheme
 from structrl.frozen_base import FROZEN_BASE, FrozenBase, merge
 from structrl.models.base import FlowModel
 from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
@@ -49,10 +49,14 @@ MODEL_PREFIX = "model."
 class ExplorationSpec:
     """Which exploration method, at which base noise level, with which overrides (JSON-able), and
     optionally the number of denoising steps T to use instead of the checkpoint's (the agent then
-    acts, trains and checkpoints at that T)."""
+    acts, trains and checkpoints at that T).
+
+    The default sigma is z-scored actions' (SIGMA_NORMALISED); the level that suits a given policy
+    is `structrl.exploration.default_sigma(its stats)`, which `Agent.from_checkpoint` and every
+    command use when given none."""
 
     method: str = "structrl"
-    sigma: float = 0.2
+    sigma: float = SIGMA_NORMALISED
     overrides: tuple[tuple[str, object], ...] = ()
     denoise_steps: int | None = None
 
@@ -74,6 +78,13 @@ class ExplorationSpec:
                    denoise_steps=d.get("denoise_steps"))  # fmt: skip
 
 
+def saved_exploration(ckpt: Checkpoint) -> ExplorationSpec | None:
+    """The exploration an agent checkpoint was saved with (its noise heads are trained for it);
+    None for an SFT checkpoint."""
+    saved = ckpt.extra.get("exploration")
+    return ExplorationSpec.from_dict(saved) if saved else None
+
+
 class Agent(nn.Module):
     def __init__(self, model: FlowModel, stats: NormStats, policy: PolicyConfig, exploration: ExplorationSpec) -> None:
         super().__init__()
@@ -91,12 +102,12 @@ class Agent(nn.Module):
     @classmethod
     def from_checkpoint(cls, path: str | Path | Checkpoint, exploration: ExplorationSpec | None = None) -> Agent:
         """From an SFT checkpoint (fresh noise and value heads) or an agent checkpoint (all, when
-        `exploration` is the one it was saved with)."""
+        `exploration` is the one it was saved with). `exploration` None: the one the checkpoint
+        saved, else "structrl" at `default_sigma` of the checkpoint's action statistics."""
         ckpt = path if isinstance(path, Checkpoint) else load_checkpoint(path)
-        saved = ckpt.extra.get("exploration")
-        saved = ExplorationSpec.from_dict(saved) if saved else None
+        saved = saved_exploration(ckpt)
         if exploration is None:
-            exploration = saved or ExplorationSpec()
+            exploration = saved or ExplorationSpec(sigma=default_sigma(ckpt.stats))
         agent = cls(ckpt.build_model(), ckpt.stats, ckpt.policy, exploration)
         if ckpt.extra_weights and saved == exploration:
             agent.load_tensors({**agent._model_tensors(), **ckpt.extra_weights})

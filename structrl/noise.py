@@ -26,6 +26,13 @@ from structrl.rng import Generator, randn
 
 LOG_2PI = math.log(2 * math.pi)
 
+# Base noise levels in the policy's action space. SIGMA_NORMALISED is for z-scored actions (units
+# of each dimension's demo spread; `structrl sft`'s default) and is the library's default where a
+# config here names none; a policy in controller units wants SIGMA_CONTROLLER_UNITS. Code that has
+# the policy's statistics picks between the two with `structrl.exploration.default_sigma`.
+SIGMA_NORMALISED = 0.2
+SIGMA_CONTROLLER_UNITS = 0.05
+
 
 # ---------------------------------------------------------------------------- validation
 def _finite(name: str, x: torch.Tensor) -> None:
@@ -226,7 +233,7 @@ def _logit(p: torch.Tensor) -> torch.Tensor:
 class StructuredNoiseConfig:
     """The structured law's head; rho and bounds per (pos, rot, grip) default to paper App. G."""
 
-    sigma_base: float = 0.2
+    sigma_base: float = SIGMA_NORMALISED  # z-scored actions' default (see SIGMA_NORMALISED)
     rho: tuple[float, float, float] = (0.8, 0.6, 0.7)  # pos, rot, grip
     bounds: tuple[tuple[float, float], ...] = ((0.1, 2.0), (0.1, 1.5), (0.1, 3.0))
     learn_rho: bool = False
@@ -300,7 +307,7 @@ class StructuredNoiseHead(nn.Module):
 class GaussianNoise(nn.Module):
     """The action-space Gaussian baseline: sigma fixed, or learnable (one log-sigma per dim)."""
 
-    def __init__(self, action_dim: int, sigma: float = 0.2, *, learnable: bool = False) -> None:
+    def __init__(self, action_dim: int, sigma: float = SIGMA_NORMALISED, *, learnable: bool = False) -> None:
         super().__init__()
         if not sigma > 0:
             raise ValueError(f"sigma must be > 0, got {sigma}")

@@ -326,3 +326,33 @@ def test_row_generators_check_their_rows():
         RowGenerators([torch.Generator()], [1, 2])
     with pytest.raises(ValueError, match="draw of 4 rows"):
         randn((4, 2), RowGenerators([torch.Generator()], [3]))
+
+
+def test_the_library_default_sigma_is_z_scored_actions_and_a_checkpoint_gets_its_own(tiny_checkpoint, tmp_path):
+    """Every library default base noise level is the one constant for z-scored actions; an agent
+    built from a checkpoint with no exploration named takes `default_sigma` of its action statistics
+    (0.05 in controller units), and one that saved an exploration keeps it."""
+    import inspect
+
+    import numpy as np
+
+    from structrl.agent import Agent, ExplorationSpec
+    from structrl.data.normalize import NormStats
+    from structrl.exploration import SIGMA_CONTROLLER_UNITS, SIGMA_NORMALISED, default_sigma
+    from structrl.noise import GaussianNoise, StructuredNoiseConfig
+
+    assert (SIGMA_NORMALISED, SIGMA_CONTROLLER_UNITS) == (0.2, 0.05)
+    defaults = (ExplorationSpec().sigma, StructuredNoiseConfig().sigma_base, ActionSpaceConfig().gaussian_sigma,
+                inspect.signature(make_scheme).parameters["sigma"].default,
+                inspect.signature(GaussianNoise).parameters["sigma"].default)  # fmt: skip
+    assert defaults == (SIGMA_NORMALISED,) * 5
+    zscored = NormStats(np.zeros(6), np.ones(6), np.full(7, 0.1), np.full(7, 0.5))
+    units = NormStats(np.zeros(6), np.ones(6), np.zeros(7), np.ones(7))
+    assert (default_sigma(zscored), default_sigma(units), default_sigma(None)) == (0.2, 0.05, 0.05)
+    for stats, sigma in ((units, 0.05), (zscored, 0.2)):
+        agent = Agent.from_checkpoint(tiny_checkpoint("PushCube-v1", state_dim=6, stats=stats, name="defaults"))
+        assert agent.exploration == ExplorationSpec("structrl", sigma)
+        assert agent.scheme.config.structured.sigma_base == sigma
+    gaussian = Agent.from_checkpoint(tiny_checkpoint("PushCube-v1", state_dim=6, stats=units, name="defaults"),
+                                     ExplorationSpec("gaussian", 0.3))  # fmt: skip
+    assert Agent.from_checkpoint(gaussian.save(tmp_path / "gaussian", step=1)).exploration.sigma == 0.3

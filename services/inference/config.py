@@ -37,8 +37,11 @@ class ServeConfig:
     redis_url: str | None = None  # default: $REDIS_URL, else a local redis-server
     replay: str | None = None  # replay buffer prefix; default: the run id, else "serve"
     replay_capacity: int = 200_000
-    method: str | None = None  # exploration preset for a checkpoint (default: the checkpoint's own)
-    sigma: float | None = None  # with method: its base noise level
+    # exploration for a checkpoint; default: the one it saved (a trained agent), else structrl
+    method: str | None = None
+    # with method: its base noise level; default: the saved one for the saved method, else 0.2 for
+    # z-scored actions and 0.05 in controller units (`services.presets.default_sigma`)
+    sigma: float | None = None
     max_batch_rows: int = 64
     max_wait_ms: float = 0.0
     max_body_bytes: int = 16 << 20
@@ -65,6 +68,8 @@ class ServeConfig:
             raise ValueError("--task picks one of a checkpoint's tasks; it needs --checkpoint")
         if self.sigma is not None and self.method is None:
             raise ValueError("--sigma needs --method")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError(f"--sigma must be > 0, got {self.sigma}")
         if not 1 <= self.port <= 65535 and self.port != 0:
             raise ValueError(f"--port must be in [1, 65535], got {self.port}")
         if self.replay_capacity < 1 or self.torch_threads < 1 or self.poll_s <= 0:

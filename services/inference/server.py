@@ -36,15 +36,17 @@ TOKEN_ENV = "STRUCTRL_API_TOKEN"
 
 
 def _initial_agent(cfg: ServeConfig, store: WeightStore | None):
-    from services.presets import method
+    from services.presets import checkpoint_exploration
     from structrl.agent import Agent
-    from structrl.checkpoint import load_checkpoint
+    from structrl.checkpoint import load_task_checkpoint
     from structrl.frozen_base import FROZEN_BASE, FrozenBase
 
     if cfg.checkpoint is not None:
-        ckpt = load_checkpoint(cfg.checkpoint)
-        exploration = method(cfg.method, cfg.sigma, stats=ckpt.stats) if cfg.method else None
-        return Agent.from_checkpoint(ckpt if cfg.task is None else ckpt.for_task(cfg.task), exploration), 0
+        # the task's statistics set the default noise level; a trained agent keeps its saved exploration
+        ckpt = load_task_checkpoint(cfg.checkpoint, cfg.task)
+        exploration = checkpoint_exploration(ckpt, cfg.method, cfg.sigma)
+        log.info("exploration %s", exploration.to_dict())
+        return Agent.from_checkpoint(ckpt, exploration), 0
     assert store is not None
     deadline = time.monotonic() + cfg.wait_for_weights_s
     while store.latest_version() is None:

@@ -24,6 +24,8 @@ A new method is one registry entry (a new chain is a new `ExplorationScheme` sub
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from structrl.exploration.action_space import (
     CONSISTENCY_VARIANTS,
     REPLAY_MODES,
@@ -41,7 +43,11 @@ from structrl.exploration.in_chain import (
     flow_sde_moments,
 )
 from structrl.models.base import FlowModel
+from structrl.noise import SIGMA_CONTROLLER_UNITS, SIGMA_NORMALISED
 from structrl.registry import Registry
+
+if TYPE_CHECKING:
+    from structrl.data.normalize import NormStats
 
 # The paper's comparisons (Sec. 5, ablation b).
 METHODS: Registry[Method] = Registry(
@@ -71,11 +77,25 @@ def action_space_methods() -> tuple[str, ...]:
     return tuple(name for name, method in METHODS.items() if method.action_space)
 
 
+def default_sigma(stats: NormStats | None) -> float:
+    """The base noise level for a policy whose action statistics are `stats` (None: controller
+    units), the one every command uses when given none. The level is in the policy's action space,
+    so it depends on how the checkpoint normalises actions (the in-chain methods ignore it and use
+    their own scales):
+    - z-scored actions (`structrl sft`'s default): units of each dimension's demo spread, as in the
+      paper's normalised VLA action spaces; SIGMA_NORMALISED = 0.2 is the paper's ManiSkill setting;
+    - controller units (`--action-norm none`): SIGMA_CONTROLLER_UNITS = 0.05, about the demos' own
+      per-dimension spread in position and 1-8x it in rotation on PushCube (docs/RESULTS.md, "Noise
+      in the demos' units")."""
+    return SIGMA_NORMALISED if stats is not None and stats.actions_normalised else SIGMA_CONTROLLER_UNITS
+
+
 def make_scheme(
-    name: str, model: FlowModel, *, denoise_steps: int, sigma: float = 0.2, **overrides
+    name: str, model: FlowModel, *, denoise_steps: int, sigma: float = SIGMA_NORMALISED, **overrides
 ) -> ExplorationScheme:
     """The exploration scheme of method `name` for `model`; sigma is the base noise level of the
-    methods that take one, `overrides` set fields of the chain's config."""
+    methods that take one (default: z-scored actions'; a caller with the policy's statistics passes
+    `default_sigma(stats)`), `overrides` set fields of the chain's config."""
     return METHODS[name].build(model, denoise_steps=denoise_steps, sigma=sigma, **overrides)
 
 
@@ -84,6 +104,8 @@ __all__ = [
     "LAWS",
     "METHODS",
     "REPLAY_MODES",
+    "SIGMA_CONTROLLER_UNITS",
+    "SIGMA_NORMALISED",
     "ActionSpaceConfig",
     "ActionSpaceScheme",
     "Evaluated",
@@ -96,6 +118,7 @@ __all__ = [
     "Sampled",
     "action_space_methods",
     "consistency_variant",
+    "default_sigma",
     "flow_sde_moments",
     "jump_to_zero",
     "make_scheme",

@@ -15,7 +15,7 @@ import torch
 from structrl.exploration.base import Evaluated, ExplorationScheme, Method, Sampled, full_index, per_group
 from structrl.flow import euler_integrate, euler_step, flow_times, sample_noise
 from structrl.models.base import FlowModel
-from structrl.noise import GaussianNoise, NoiseLaw, StructuredNoiseConfig, StructuredNoiseHead
+from structrl.noise import SIGMA_NORMALISED, GaussianNoise, NoiseLaw, StructuredNoiseConfig, StructuredNoiseHead
 from structrl.rng import Generator, randint
 
 REPLAY_MODES = ("euler", "jump")
@@ -45,7 +45,7 @@ class ActionSpaceConfig:
     train_replay: str = "euler"
     inference: str = "euler"
     random_depth: bool = False
-    gaussian_sigma: float = 0.2
+    gaussian_sigma: float = SIGMA_NORMALISED  # z-scored actions' default (`structrl.noise.SIGMA_NORMALISED`)
     learn_gaussian_sigma: bool = False
     structured: StructuredNoiseConfig = field(default_factory=StructuredNoiseConfig)
 

@@ -26,7 +26,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from services.inference.server import ServeConfig, build_app
 from services.store import ReplayBuffer, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
-from structrl.agent import Agent
+from structrl.agent import Agent, ExplorationSpec
 from structrl.client import AsyncPolicyClient, PolicyClient, PolicyServerError
 from structrl.data.normalize import NormStats
 from structrl.wire import jsonable, packb
@@ -430,6 +430,42 @@ def test_metrics_parse_and_policy_metadata_and_openapi_describe_the_policy(check
     assert m["structrl_inference_transitions_accepted_total{buffer=online}"] == 2
 
 
+def _served_noise(url: str, rows: int = 64) -> tuple[dict, float]:
+    """(the exploration /v1/policy reports, the std of the noise one exploring /act batch carries
+    in the policy's action space: (action - clean) / act_std)."""
+    c = PolicyClient(url)
+    info = c.policy()
+    out = c.act(_obs(np.random.default_rng(5), rows), seed=0)
+    return info["exploration"], float(((out.action - out.clean_action) / np.asarray(info["action_std"])).std())
+
+
+def test_serve_without_a_method_explores_at_the_checkpoints_default_and_a_trained_agent_at_its_own(
+    checkpoint, tiny_checkpoint, redis_url, redis_client, tmp_path
+):
+    """No --method: structrl at `default_sigma` of the checkpoint's action statistics (0.05 in
+    controller units, 0.2 z-scored), in what /v1/policy reports and in the noise /act adds; an agent
+    checkpoint keeps the exploration it saved (for the saved method also with --method), its noise
+    head included."""
+    units = tiny_checkpoint("PushCube-v1", state_dim=S, action_dim=D, chunk_size=C, name="units")  # identity stats
+    for path, sigma in ((units, 0.05), (checkpoint, 0.2)):
+        with served(redis_url, checkpoint=path) as url:
+            exploration, noise = _served_noise(url)
+        assert (exploration["method"], exploration["sigma"]) == ("structrl", sigma)
+        assert abs(noise / sigma - 1) < 0.1, (path, noise)  # the structured head starts at sigma_base
+    trained = Agent.from_checkpoint(units, ExplorationSpec("gaussian", 0.3, (("learn_gaussian_sigma", True),)))
+    with torch.no_grad():
+        trained.scheme.noise.log_sigma.fill_(np.log(0.15))  # a trained head, away from the spec's 0.3
+    agent_ckpt = str(trained.save(tmp_path / "agent", step=3))
+    for kw in ({}, {"method": "gaussian"}):
+        with served(redis_url, checkpoint=agent_ckpt, **kw) as url:
+            exploration, noise = _served_noise(url)
+        assert ExplorationSpec.from_dict(exploration) == trained.exploration
+        assert abs(noise / 0.15 - 1) < 0.1, (kw, noise)  # the saved head, not a fresh one at 0.3
+    with served(redis_url, checkpoint=agent_ckpt, method="structrl") as url:
+        exploration, noise = _served_noise(url)
+    assert (exploration["method"], exploration["sigma"]) == ("structrl", 0.05) and abs(noise / 0.05 - 1) < 0.1
+
+
 # ---------------------------------------------------------------------------- faults
 def test_redis_outage_keeps_serving_last_weights_reports_degraded_and_recovers(checkpoint, tmp_path):
     port = free_port()
@@ -541,6 +577,7 @@ def test_serve_command_starts_and_refuses_an_unknown_checkpoint(checkpoint, redi
         c = PolicyClient(f"http://127.0.0.1:{port}", token="tok")
         c.wait_ready(60)
         assert c.act(np.zeros(S)).action.shape == (C, D)
+        assert c.policy()["exploration"]["sigma"] == 0.2  # no --method: the z-scored checkpoint's default
         assert httpx.get(f"http://127.0.0.1:{port}/v1/policy").status_code == 401
     finally:
         proc.terminate()
