@@ -21,7 +21,6 @@ from services.learner.awac import AWACLearnerConfig, AWACService
 from services.process import init_process, stop_on_signals
 from services.store import connect
 from services.store.keys import check_name
-from structrl.agent import ExplorationSpec
 from structrl.algos.awac import AWACConfig
 from structrl.checkpoint import is_checkpoint
 from structrl.learners.awac import AWACUpdateConfig
@@ -38,8 +37,13 @@ class AWACOptions:
     have a default, it is theirs.
     """
 
-    method: str = "structrl"  # an action-space method (`structrl.exploration.action_space_methods()`)
-    sigma: float = 0.1
+    method: str = AWACLearnerConfig.method  # an action-space method (`structrl.exploration.action_space_methods()`)
+    # The base noise level; None: the start checkpoint's own for --method (a resumed run keeps its
+    # level), else `services.presets.default_sigma` of its action statistics (0.2 z-scored, 0.05 in
+    # controller units), as train, eval and serve. It was 0.1: set with the first learner, when
+    # actions were in controller units and train's default was 0.05, with no run or note behind
+    # it; the AWAC figures in docs/RESULTS.md pass --sigma 0.1 themselves (bench/awac_learning.py).
+    sigma: float | None = AWACLearnerConfig.sigma
     replay_capacity: int = 200_000
     utd: float = AWACLearnerConfig.utd  # critic updates per online transition ingested
     batch_size: int = AWACLearnerConfig.batch_size
@@ -64,6 +68,8 @@ class AWACOptions:
         if self.method not in action_space_methods():
             known = ", ".join(action_space_methods())
             raise ValueError(f"--method must be an action-space method ({known}), got {self.method!r}")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError(f"--sigma must be > 0, got {self.sigma}")
 
     def to_argv(self) -> list[str]:
         """These options as `structrl awac` flags, the ones set away from their defaults (for the
@@ -86,6 +92,10 @@ class AWACRunConfig(AWACOptions):
     """Off-policy AWAC on a robot's transitions (Redis replay), publishing weights for `structrl serve --run`."""
 
     checkpoint: str  # SFT checkpoint to adapt (decoded with T = 1)
+    # A multi-task checkpoint's task to adapt, with its statistics (default: its first). The
+    # published versions are that task's policy: serve them with `serve --run RUN`, or
+    # `serve --checkpoint CKPT --task TASK --run RUN` (a VLA over a frozen base needs --checkpoint).
+    task: str | None = None
     run: str = "awac"
     replay: str | None = None  # replay buffer prefix; default: the run id (as `structrl serve --run`)
     max_updates: int | None = None
@@ -137,7 +147,7 @@ def _start(cmd: AWACRunConfig) -> AWACService:
     if not url:
         raise ValueError("the AWAC learner reads the inference server's Redis: give --redis-url or set REDIS_URL")
     cfg = AWACLearnerConfig(
-        checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), exploration=ExplorationSpec(cmd.method, cmd.sigma),
+        checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), task=cmd.task, method=cmd.method, sigma=cmd.sigma,
         awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr),
         batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, min_transitions=cmd.min_transitions,
         publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
@@ -152,6 +162,7 @@ def _start(cmd: AWACRunConfig) -> AWACService:
         cmd.run_dir.mkdir(parents=True, exist_ok=True)
         sd = [{"targets": [f"127.0.0.1:{port}"], "labels": {"job": "structrl-awac", "run": cmd.run}}]
         (cmd.run_dir / "prometheus_targets.json").write_text(json.dumps(sd, indent=2))
-    log.info("AWAC learner for run %s (resumed from %s), version %d, metrics on %s", cmd.run,
-             service.resumed_from, service.version, port)  # fmt: skip
+    agent = service.learner.agent
+    log.info("AWAC learner for run %s on %s (resumed from %s), exploration %s, version %d, metrics on %s", cmd.run,
+             agent.policy.task, service.resumed_from, agent.exploration.to_dict(), service.version, port)  # fmt: skip
     return service

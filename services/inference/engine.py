@@ -155,10 +155,12 @@ class PolicyEngine:
         """Serve `version` from the next batch on; False (nothing changes) if it is not newer."""
         if version <= self.version:
             return False
-        if _architecture(config) != _architecture(self._config):
+        theirs, ours = _architecture(config), _architecture(self._config)
+        if theirs != ours:
+            # a multi-task checkpoint's versions are one task's policy: the server serves that task (--task)
+            what = f"model {theirs[:2]} vs {ours[:2]}" if theirs[:2] != ours[:2] else f"policy {theirs[2]} vs {ours[2]}"
             raise WeightMismatchError(
-                f"version {version} has another architecture or policy config than the served one "
-                f"(model {_architecture(config)[:2]} vs {_architecture(self._config)[:2]})"
+                f"version {version} has another architecture or policy config than the served one ({what})"
             )
         spare = self._spare
         if (

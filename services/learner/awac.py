@@ -21,6 +21,7 @@ on its retry.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -31,12 +32,14 @@ import redis
 
 from services.learner.scaffold import LearnerScaffold, ScaffoldedService
 from services.metrics import AWAC_GAUGES, AWACMetrics
+from services.presets import DEFAULT_METHOD, checkpoint_exploration
 from services.store import MixedSampler, ReplayBuffer
 from services.store.memory import redis_memory
 from services.store.rate_limit import RateLimit, RateLimiter, RateState
 from services.store.replay import PrefetchSampler
-from structrl.agent import ExplorationSpec
-from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
+from structrl.agent import Agent, ExplorationSpec
+from structrl.checkpoint import Checkpoint, load_task_checkpoint
+from structrl.learners.awac import AWACLearner, AWACUpdateConfig
 
 log = logging.getLogger("structrl.awac")
 
@@ -45,7 +48,11 @@ log = logging.getLogger("structrl.awac")
 class AWACLearnerConfig:
     checkpoint: str  # the SFT checkpoint to start from (decoded with T = 1)
     run_dir: str  # checkpoints go to <run_dir>/checkpoints, where a restart resumes from
-    exploration: ExplorationSpec = field(default_factory=lambda: ExplorationSpec("structrl", 0.1))
+    task: str | None = None  # a multi-task checkpoint's task to adapt, with its statistics (default: its first)
+    method: str = DEFAULT_METHOD  # an action-space method
+    # its base noise level; None: the start checkpoint's own for that method (a resumed run's),
+    # else `services.presets.default_sigma` of the task's action statistics (`awac_exploration`)
+    sigma: float | None = None
     awac: AWACUpdateConfig = field(default_factory=AWACUpdateConfig)
     batch_size: int = 256
     demo_fraction: float = 0.5
@@ -70,6 +77,22 @@ class AWACLearnerConfig:
             raise ValueError(f"keep_versions must be >= 1 or None, got {self.keep_versions}")
         if self.critic_warmup < 0 or self.min_transitions < 1:
             raise ValueError("critic_warmup must be >= 0 and min_transitions >= 1")
+        if self.sigma is not None and not self.sigma > 0:
+            raise ValueError(f"sigma must be > 0, got {self.sigma}")
+
+
+def awac_exploration(ckpt: Checkpoint, method: str, sigma: float | None) -> ExplorationSpec:
+    """The exploration AWAC adapts `ckpt` (one task's policy) with: `checkpoint_exploration`'s,
+    without a number of denoising steps (AWAC decodes with T = 1 from the stored x1)."""
+    exploration = checkpoint_exploration(ckpt, method, sigma)
+    return dataclasses.replace(exploration, denoise_steps=None)
+
+
+def t1_task_agent(ckpt: Checkpoint, exploration: ExplorationSpec) -> Agent:
+    """`ckpt`'s policy decoded in one Euler step (the stored latent is then x1), as
+    `structrl.learners.awac.t1_agent` builds it from a path."""
+    return Agent.from_checkpoint(dataclasses.replace(ckpt, policy=dataclasses.replace(ckpt.policy, denoise_steps=1)),
+                                 exploration)  # fmt: skip
 
 
 class AWACService(ScaffoldedService):
@@ -88,7 +111,9 @@ class AWACService(ScaffoldedService):
         self.limiter = RateLimiter(RateLimit(cfg.min_transitions, cfg.utd * cfg.batch_size), batch=cfg.batch_size)
         self._inserts: tuple[int, int] | None = None  # (online, demo) counters as last read
         self._memory_read_at = -float("inf")
-        agent = t1_agent(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.exploration)
+        # a task the checkpoint was not trained on fails here, before anything is written
+        start = load_task_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.task)
+        agent = t1_task_agent(start, awac_exploration(start, cfg.method, cfg.sigma))
         self.learner = AWACLearner(agent, cfg.awac, device=self.scaffold.device, seed=cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.scaffold.restore(self.learner)
@@ -220,4 +245,4 @@ class AWACService(ScaffoldedService):
         return done
 
 
-__all__ = ["AWACLearnerConfig", "AWACService"]
+__all__ = ["AWACLearnerConfig", "AWACService", "awac_exploration", "t1_task_agent"]
