@@ -22,7 +22,7 @@ from services.process import init_process, stop_on_signals
 from services.store import connect
 from services.store.keys import check_name
 from structrl.algos.awac import AWACConfig
-from structrl.checkpoint import is_checkpoint
+from structrl.checkpoint import is_checkpoint, load_checkpoint
 from structrl.learners.awac import AWACUpdateConfig
 
 log = logging.getLogger("structrl.awac")
@@ -111,6 +111,8 @@ class AWACRunConfig(AWACOptions):
             check_name("--replay", self.replay)
         if not is_checkpoint(self.checkpoint):
             raise ValueError(f"checkpoint not found: {self.checkpoint}")
+        if self.task is not None:  # one the checkpoint was not trained on: refused before Redis is reached
+            load_checkpoint(self.checkpoint, tensors=False).for_task(self.task)
 
     @property
     def run_dir(self) -> Path:

@@ -99,3 +99,8 @@ def test_awac_refuses_a_task_the_checkpoint_was_not_trained_on_in_one_line(two_t
         "was trained on PushCube-v1, PickCube-v1, not StackCube-v1"
     ), r.stderr
     assert not out.exists() and redis_client.keys("*") == []
+    # refused by the config, before Redis is reached: the same line without a Redis
+    r = subprocess.run([sys.executable, "-m", "services.cli", "awac", "--checkpoint", two_tasks, "--task",
+                        "StackCube-v1", "--redis-url", "redis://127.0.0.1:1/0", "--out-dir", str(out)],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 2 and r.stderr.splitlines() == [line] and not out.exists()
