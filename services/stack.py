@@ -36,7 +36,7 @@ from services.process import stop_on_signals
 from services.store.keys import check_name
 from services.store.local_redis import free_port
 from services.store.memory import DEFAULT_MAXMEMORY, EVICTION_POLICY, parse_bytes
-from structrl.checkpoint import is_checkpoint
+from structrl.checkpoint import is_checkpoint, load_checkpoint
 
 Service = Literal["redis", "learner", "inference", "prometheus"]
 ORDER: tuple[Service, ...] = get_args(Service)  # started in this order, stopped in reverse
@@ -49,6 +49,7 @@ class StackUpConfig:
 
     checkpoint: str  # the SFT checkpoint the learner adapts
     run: str = "robot"
+    task: str | None = None  # a multi-task checkpoint's task to adapt and serve (default: its first)
     dir: str = DEFAULT_DIR
     # the learner's options; their flags are the stack's own (--sigma, not --learner.sigma)
     learner: Annotated[AWACOptions, tyro.conf.arg(name="")] = field(default_factory=AWACOptions)
@@ -64,6 +65,8 @@ class StackUpConfig:
         parse_bytes(self.redis_maxmemory)
         if not is_checkpoint(self.checkpoint):
             raise ValueError(f"stack up needs --checkpoint pointing at a checkpoint, got {self.checkpoint}")
+        if self.task is not None:  # one the checkpoint was not trained on: refused before anything starts
+            load_checkpoint(self.checkpoint, tensors=False).for_task(self.task)
         if self.prometheus and shutil.which("prometheus") is None:
             raise ValueError("prometheus is not installed (scripts/setup.sh installs it), or pass --no-prometheus")
 
@@ -219,8 +222,9 @@ def up(cfg: StackUpConfig) -> dict:
 
         _wait(redis_up, "redis-server", cfg.timeout_s, pids)
         learner_dir = root / "awac"
+        task = ["--task", cfg.task] if cfg.task is not None else []
         learner_args = [*exe, "awac", "--checkpoint", cfg.checkpoint, "--run", cfg.run, "--out-dir", str(learner_dir),
-                        "--redis-url", redis_url, *cfg.learner.to_argv()]  # fmt: skip
+                        "--redis-url", redis_url, *task, *cfg.learner.to_argv()]  # fmt: skip
         _spawn("learner", learner_args, root, state)
         save()
         # from the checkpoint (a VLA's versions leave out its frozen VLM, which the server keeps),
@@ -228,7 +232,7 @@ def up(cfg: StackUpConfig) -> dict:
         explore = ["--method", cfg.learner.method]
         if cfg.learner.sigma is not None:
             explore += ["--sigma", str(cfg.learner.sigma)]
-        inference_args = [*exe, "serve", "--checkpoint", cfg.checkpoint, "--run", cfg.run, *explore, "--port",
+        inference_args = [*exe, "serve", "--checkpoint", cfg.checkpoint, *task, "--run", cfg.run, *explore, "--port",
                           str(inf_port), "--redis-url", redis_url, "--poll-s", "0.5"]  # fmt: skip
         _spawn("inference", inference_args, root, state)
         save()

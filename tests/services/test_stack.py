@@ -129,3 +129,10 @@ def test_the_stack_learns_from_robot_sim_survives_faults_and_stops_clean(pick_ch
         down(str(d))
     assert pids and not any(_alive(p) for p in pids.values())
     assert not (d / "stack.json").exists()
+
+
+def test_stack_up_refuses_a_task_its_checkpoint_was_not_trained_on(pick_checkpoint, tmp_path):
+    with pytest.raises(ValueError, match="PushCube-v1"):
+        StackUpConfig(checkpoint=pick_checkpoint, task="PushCube-v1", dir=str(tmp_path / "stack"), prometheus=False)
+    assert not (tmp_path / "stack").exists()
+    assert StackUpConfig(checkpoint=pick_checkpoint, task="PickCube-v1", prometheus=False).task == "PickCube-v1"
