@@ -11,7 +11,10 @@ VLA's observation adding each pair's camera frames and its task's instruction as
 (the model's own `preprocess_images` takes the frames to its input). Several demo directories
 (a VLA only: the small decoder reads no instruction) train one multi-task policy: every task is
 normalised with its own statistics (`SFTData`), its state zero-padded to the widest task's, and
-the checkpoint records each task's statistics (`Checkpoint.for_task`).
+the checkpoint records each task's statistics (`Checkpoint.for_task`). The state is z-scored,
+except for a family whose model reads it on [-1, 1] (`state_norm_of`: pi0.5, whose prompt holds
+it as bins): its 1st and 99th percentiles then go to -1 and 1, as openpi and LeRobot normalise
+pi0.5's state; the actions follow --action-norm either way.
 
 `--init-from CKPT` starts a VLA from an existing pi0 / pi0.5 checkpoint instead of a preset's
 random weights (an imported openpi / LeRobot one, or one of our SFT / PPO checkpoints): the model
@@ -43,10 +46,10 @@ from structrl.checkpoint import (
     save_checkpoint,
 )
 from structrl.data.dataset import ChunkBatch, DemoSet, load_demos, make_chunk_batch
-from structrl.data.normalize import NormStats
+from structrl.data.normalize import NormStats, quantile_stats
 from structrl.flow import flow_matching_loss, sample_flow_time
 from structrl.models.base import FlowModel, Observation
-from structrl.models.registry import DEFAULT_FAMILY, build_model, family_of
+from structrl.models.registry import DEFAULT_FAMILY, FAMILIES, build_model, family_of
 from structrl.models.state_flow import FlowModelConfig
 from structrl.models.vla import VLA_PRESETS, WordTokenizer, preset_family, vla_preset, word_vocabulary
 from structrl.sft_init import InitCheckpoint, load_init, model_config_from, parse_camera_map
@@ -207,10 +210,20 @@ class SFTData:
                          "num_demos": len(t.demos.trajectories)} for t in self.tasks}  # fmt: skip
 
 
-def load_sft_data(cfg: SFTConfig, *, chunk_size: int | None = None) -> SFTData:
+def state_norm_of(family: str) -> str:
+    """How SFT normalises the state of `family`: its model class's `STATE_NORM` ("quantiles" for
+    pi0.5, which reads the state as bins over [-1, 1]), else "zscore"."""
+    return getattr(FAMILIES[family].model, "STATE_NORM", "zscore")
+
+
+def load_sft_data(cfg: SFTConfig, *, chunk_size: int | None = None, state_norm: str = "zscore") -> SFTData:
     """Every --demos directory, grouped by task and checked against the policy: one control mode;
     for a VLA, frames of the same cameras at one size everywhere (`model_config` checks that size).
-    Pairs are cut at `chunk_size` (None: `cfg.chunk_size`, else 5)."""
+    Pairs are cut at `chunk_size` (None: `cfg.chunk_size`, else 5). `state_norm`: "zscore" (the
+    demos' statistics) or "quantiles" (each task's state q01 / q99 onto [-1, 1],
+    `quantile_stats`, over the states the pairs are cut at); the actions' follow `cfg.action_norm`."""
+    if state_norm not in ("zscore", "quantiles"):
+        raise ValueError(f"state normalisation must be 'zscore' or 'quantiles', got {state_norm!r}")
     chunk_size = chunk_size or cfg.chunk_size or DEFAULT_CHUNK_SIZE
     by_task: dict[str, TaskDemos] = {}
     modes: dict[str, str] = {}
@@ -233,7 +246,8 @@ def load_sft_data(cfg: SFTConfig, *, chunk_size: int | None = None) -> SFTData:
     if len(set(modes.values())) > 1:
         raise ValueError("SFTConfig.demos: every directory must share one control mode, got "
                          + ", ".join(f"{p}: {m}" for p, m in modes.items()))  # fmt: skip
-    tasks = [replace(t, stats=t.stats.with_action_norm(cfg.action_norm)) for t in by_task.values()]
+    tasks = [replace(t, stats=_state_stats(t, state_norm).with_action_norm(cfg.action_norm))
+             for t in by_task.values()]  # fmt: skip
     widths = {t.stats.action_dim for t in tasks}
     if len(widths) > 1:
         raise ValueError(f"SFTConfig.demos: the tasks' action widths differ ({sorted(widths)})")
@@ -242,8 +256,17 @@ def load_sft_data(cfg: SFTConfig, *, chunk_size: int | None = None) -> SFTData:
     batches = [make_chunk_batch(replace(t.demos, stats=t.stats), chunk_size, state_dim=pad_to) for t in tasks]
     first = tasks[0].demos
     recorded = first.meta.get("env_info", {}).get("env_kwargs", {}).get("obs_mode")
+    obs_mode = "rgb" if recorded == "rgb" else "state"
     return SFTData(batch=ChunkBatch.concatenate(batches), tasks=tasks, control_mode=first.control_mode,
-                   state_dim=state_dim, action_dim=widths.pop(), obs_mode="rgb" if recorded == "rgb" else "state")
+                   state_dim=state_dim, action_dim=widths.pop(), obs_mode=obs_mode)  # fmt: skip
+
+
+def _state_stats(task: TaskDemos, state_norm: str) -> NormStats:
+    """The task's statistics with the state's for `state_norm` (the actions' as they are)."""
+    if state_norm == "zscore":
+        return task.stats
+    mean, std = quantile_stats(np.concatenate([x.obs[: len(x.actions)] for x in task.demos.trajectories]))
+    return replace(task.stats, obs_mean=mean, obs_std=std)
 
 
 def _check_images(cfg: SFTConfig, path: str, demos: DemoSet, *, first: TaskDemos | None) -> None:
@@ -365,7 +388,8 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     anything is written: a bad one is a ValueError naming it. A run's own latest checkpoint
     (resuming) takes precedence over `cfg.init_from`, which must still agree with it."""
     init = load_init(cfg)
-    data = load_sft_data(cfg, chunk_size=init.config.chunk_size if init is not None else None)
+    state_norm = state_norm_of(init.family if init is not None else cfg.family)
+    data = load_sft_data(cfg, chunk_size=init.config.chunk_size if init is not None else None, state_norm=state_norm)
     latest = find_latest(cfg.checkpoint_dir) if cfg.resume else None
     model = build_sft_model(cfg, data, init, init_weights=latest is None)  # a resume overwrites them
     model_cfg = model.config
@@ -379,7 +403,7 @@ def train_sft(cfg: SFTConfig, *, on_step: Callable[[SFTProgress], None] | None =
     generator = torch.Generator().manual_seed(cfg.seed)
     step = 0
     record = {"sft": _jsonable(asdict(cfg)), "num_demos": sum(len(t.demos.trajectories) for t in data.tasks),
-              "num_pairs": len(samples), "tasks": data.task_record()}  # fmt: skip
+              "num_pairs": len(samples), "tasks": data.task_record(), "state_norm": state_norm}  # fmt: skip
     if init is not None:
         record["sft"]["policy"] = None  # the model is the checkpoint's, not a preset's
         record["init_from"] = init.record(dict(zip(model_cfg.cameras, init.config.cameras, strict=True)))

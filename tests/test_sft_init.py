@@ -176,6 +176,7 @@ def test_our_own_sft_and_agent_checkpoints_start_a_run(tmp_path):
     cfg = dict(demos=(str(demos),), steps=1, batch_size=4, warmup_steps=1)
     one = load_checkpoint(train_sft(SFTConfig(init_from=str(first), out_dir=str(tmp_path / "one"), **cfg)))
     assert one.family == "pi05" and one.policy.denoise_steps == 3 and one.model_config.tokenizer["kind"] == "words"
+    assert one.extra["state_norm"] == "quantiles"  # the init's family says how the state is normalised
     two = load_checkpoint(train_sft(SFTConfig(init_from=str(tmp_path / "one" / "checkpoints"),
                                               out_dir=str(tmp_path / "two"), denoise_steps=5, **cfg)))  # fmt: skip
     assert two.extra["init_from"]["path"] == str(one.path) and two.policy.denoise_steps == 5

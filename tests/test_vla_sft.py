@@ -1,7 +1,8 @@
 """SFT of a pi0 / pi0.5 on image demos: `load_demos` reads the frames and the instruction, a
-multi-task run pads each task's state and keeps its statistics, the trained model reads the
-prompt, `structrl sft --policy pi0-tiny` then `structrl eval` run end to end on real ManiSkill
-renders, and bad input is one line with exit status 2."""
+multi-task run pads each task's state and keeps its statistics, pi0.5's state is normalised by
+its quantiles onto [-1, 1], the trained model reads the prompt, `structrl sft --policy pi0-tiny`
+then `structrl eval` run end to end on real ManiSkill renders, and bad input is one line with
+exit status 2."""
 
 from __future__ import annotations
 
@@ -21,10 +22,12 @@ from vla_demos import synthetic_image_demos
 from structrl.checkpoint import find_latest, load_checkpoint
 from structrl.data.dataset import IMAGES_GROUP, load_demos, make_chunk_batch
 from structrl.data.demos import DemoConfig, generate_demos
+from structrl.data.normalize import STD_FLOOR, NormStats, quantile_stats
 from structrl.envs import TASK_INSTRUCTIONS
 from structrl.models.vla import preprocess_images
+from structrl.models.vla.prompt import discretize_state
 from structrl.policy import FlowPolicy
-from structrl.sft import SFTConfig, load_sft_data, train_sft
+from structrl.sft import SFTConfig, load_sft_data, state_norm_of, train_sft
 
 STRUCTRL = Path(sys.executable).parent / "structrl"
 PUSH, PICK = TASK_INSTRUCTIONS["PushCube-v1"], TASK_INSTRUCTIONS["PickCube-v1"]
@@ -95,6 +98,56 @@ def test_tasks_are_normalised_each_with_its_own_statistics_and_padded(tmp_path):
         assert data.batch.prompts[rows].tolist() == [demos.instruction] * len(obs)
         frames = np.concatenate([t.images["base"][: len(t.actions)] for t in demos.trajectories])
         np.testing.assert_array_equal(data.batch.images["base"][rows], frames)
+
+
+def test_quantile_stats_are_the_peers_quantile_normalisation():
+    """(x - mean) / std with `quantile_stats` is openpi's / LeRobot's 2 (x - q01) / (q99 - q01) - 1,
+    with q01 / q99 numpy's percentiles; a constant dimension sits at 0 with the std floor."""
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(size=(500, 1)) * 3 + 1, rng.exponential(size=(500, 1)),
+                        rng.uniform(-5, 5, size=(500, 1)), np.full((500, 1), 0.7)], axis=1)  # fmt: skip
+    q01, q99 = np.percentile(x, 1, axis=0), np.percentile(x, 99, axis=0)
+    mean, std = quantile_stats(x)
+    stats = NormStats(mean, std, np.zeros(1), np.ones(1))
+    y = rng.normal(size=(50, 4)) * 2
+    reference = 2 * (y[:, :3] - q01[:3]) / (q99[:3] - q01[:3]) - 1
+    np.testing.assert_allclose(stats.normalize_obs(y)[:, :3], np.clip(reference, -10, 10), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(stats.normalize_obs(np.stack([q01, q99]))[:, :3], [[-1] * 3, [1] * 3], atol=1e-5)
+    assert mean[3] == pytest.approx(0.7) and std[3] == STD_FLOOR
+    np.testing.assert_allclose(stats.normalize_obs(np.full((1, 4), 0.7))[:, 3], 0, atol=1e-4)
+
+
+def test_pi05_sft_puts_the_demos_states_onto_minus_one_one(tmp_path):
+    """pi0.5 reads its state as 256 bins over [-1, 1] in the prompt: its SFT checkpoint takes each
+    task's 1st and 99th state percentiles to -1 and 1, so the demos' states between them stay off
+    the end bins (a z-score would put a third of normal data there); the actions keep --action-norm's
+    statistics, and pi0 keeps the z-score."""
+    push = synthetic_image_demos(tmp_path / "push", task="PushCube-v1", state_dim=25, seed=1, num=4)
+    pick = synthetic_image_demos(tmp_path / "pick", task="PickCube-v1", state_dim=29, seed=2, num=4)
+    ckpt = load_checkpoint(train_sft(_sft([push, pick], tmp_path / "sft", policy="pi05-tiny", steps=1)))
+    assert ckpt.family == "pi05" and ckpt.extra["state_norm"] == "quantiles"
+    assert (state_norm_of("pi05"), state_norm_of("pi0"), state_norm_of("transformer_flow")) == (
+        "quantiles", "zscore", "zscore")  # fmt: skip
+    for task, path in (("PushCube-v1", push), ("PickCube-v1", pick)):
+        stats = ckpt.for_task(task).stats
+        demos = load_demos(path)
+        obs = np.concatenate([t.obs[: len(t.actions)] for t in demos.trajectories])
+        q01, q99 = np.quantile(obs, 0.01, axis=0), np.quantile(obs, 0.99, axis=0)
+        np.testing.assert_allclose(stats.normalize_obs(np.stack([q01, q99])), np.stack([-np.ones_like(q01),
+                                   np.ones_like(q99)]), atol=1e-5)  # fmt: skip
+        inside = (obs >= q01) & (obs <= q99)
+        z = stats.normalize_obs(obs)
+        assert (np.abs(z[inside]) <= 1 + 1e-5).all() and inside.mean() > 0.95
+        bins = discretize_state(z[inside])
+        assert np.isin(bins, (0, 255)).mean() < 0.01
+        recorded = json.loads((path / "stats.json").read_text())  # the demos' z-score statistics
+        np.testing.assert_allclose(stats.act_mean, recorded["act_mean"], atol=1e-6)
+        np.testing.assert_allclose(stats.act_std, recorded["act_std"], atol=1e-6)
+        assert np.isin(discretize_state(np.clip((obs - recorded["obs_mean"]) / recorded["obs_std"], -10, 10)),
+                       (0, 255)).mean() > 0.2  # fmt: skip
+    zscored = load_sft_data(_sft([push], tmp_path / "pi0"))  # what pi0 (and the default) reads
+    recorded = json.loads((push / "stats.json").read_text())
+    np.testing.assert_allclose(zscored.tasks[0].stats.obs_std, recorded["obs_std"], atol=1e-6)
 
 
 def test_a_multi_task_checkpoint_acts_on_each_task_with_its_statistics(tmp_path):

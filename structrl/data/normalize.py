@@ -1,4 +1,6 @@
-"""Normalisation statistics for observations and actions (z-scores with a std floor)."""
+"""Normalisation statistics for observations and actions: z-scores with a std floor, or for a
+state read on [-1, 1] (pi0.5's prompt bins) its 1st and 99th percentiles taken to -1 and 1, both
+kept as one (mean, std) pair per dimension."""
 
 from __future__ import annotations
 
@@ -12,6 +14,19 @@ STD_FLOOR = 1e-2
 # Normalised observations are clipped: a state far outside the demonstrations (dimensions the
 # demos barely vary get the std floor) would otherwise feed the networks values in the hundreds.
 OBS_CLIP = 10.0
+STATE_QUANTILES = (0.01, 0.99)
+
+
+def quantile_stats(x: np.ndarray, quantiles: tuple[float, float] = STATE_QUANTILES) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) [D] with (x - mean) / std taking each dimension's `quantiles` of `x` [N, D] to
+    -1 and 1: openpi's and LeRobot's quantile normalisation `2 (x - q01) / (q99 - q01) - 1` as a
+    (mean, std) pair, mean = (q01 + q99) / 2, std = (q99 - q01) / 2. The quantiles are numpy's
+    (linear interpolation over every row; the peers estimate them from a 5000-bin histogram). A
+    dimension whose quantiles are closer than 2 x STD_FLOOR gets the std floor, centred on them:
+    the peers' width of ~1e-6 there would throw a barely moving dimension from end bin to end bin."""
+    x = np.asarray(x, np.float64).reshape(-1, np.shape(x)[-1])
+    lo, hi = np.quantile(x, quantiles, axis=0)
+    return (lo + hi) / 2, np.maximum((hi - lo) / 2, STD_FLOOR)
 
 
 @dataclass(frozen=True)

@@ -198,6 +198,7 @@ class Pi0Flow(FlowModel):
     """pi0 (and, as `Pi05Flow`, pi0.5) from a `Pi0Config`: PaliGemma prefix + Gemma action expert."""
 
     PI05 = False
+    STATE_NORM = "zscore"  # how SFT normalises the state (`structrl.sft.state_norm_of`): state_proj reads it
 
     def __init__(self, config: Pi0Config) -> None:
         super().__init__()
@@ -428,6 +429,10 @@ class Pi05Flow(Pi0Flow):
     """pi0.5: the state in the prompt, the time through the expert's adaRMS norms (family "pi05")."""
 
     PI05 = True
+    # the state enters the prompt as 256 bins over [-1, 1], so SFT takes each dimension's q01 / q99
+    # onto [-1, 1] (`structrl.data.normalize.quantile_stats`), as openpi and LeRobot normalise
+    # pi0.5's state; a z-score would put a good part of it in the end bins
+    STATE_NORM = "quantiles"
 
 
 def count_parameters(module: nn.Module) -> dict[str, int]:
