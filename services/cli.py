@@ -51,8 +51,10 @@ from structrl.data.demos import DemoConfig, generate_demos
 from structrl.envs.maniskill import TASK_HORIZONS
 from structrl.evaluation import evaluate
 from structrl.exploration import METHODS
+from structrl.learners.ppo import PPOConfig
+from structrl.models.vla import VLA_PRESETS
 from structrl.policy import FlowPolicy
-from structrl.sft import ModelSize, SFTConfig, train_sft
+from structrl.sft import SMALL_POLICY, ModelSize, SFTConfig, train_sft
 from structrl.stats import binomial_se
 
 T = TypeVar("T")
@@ -180,25 +182,28 @@ class EvalConfig:
 
 def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
     """(the ActFn `structrl eval` runs, the exploration it runs with or None): the deterministic
-    policy, or with --explore the agent of that method (a checkpoint that saved the same method's
-    exploration keeps its noise head; --denoise-steps then replaces only the Euler steps)."""
+    policy, or with --explore the agent of that method around the policy's own model (built once: a
+    VLA is in memory once). A checkpoint that saved the same exploration keeps its noise head;
+    --denoise-steps then replaces only the Euler steps."""
     k = cfg.execute_steps
     if cfg.explore is None:
         return (lambda obs, gen: policy.act(obs, generator=gen)[:, :k]), None
     from services.presets import method
-    from structrl.agent import Agent, ExplorationSpec
+    from structrl.agent import MODEL_PREFIX, Agent, ExplorationSpec
 
     saved = ckpt.extra.get("exploration")
     saved = ExplorationSpec.from_dict(saved) if saved else None
     exploration = method(cfg.explore, cfg.sigma, stats=ckpt.stats)
     if saved is not None and saved.method == cfg.explore and cfg.sigma is None:
         exploration = saved  # the trained run's own scales and noise head
-    agent = Agent.from_checkpoint(ckpt, exploration)
-    if cfg.denoise_steps is not None and cfg.denoise_steps != agent.scheme.denoise_steps:
-        heads = agent.tensors()  # the loaded heads, under the same names at any T
+    heads = bool(ckpt.extra_weights) and saved == exploration  # what `Agent.from_checkpoint` loads
+    steps = exploration.denoise_steps or ckpt.policy.denoise_steps
+    if cfg.denoise_steps is not None and cfg.denoise_steps != steps:
         exploration = dataclasses.replace(exploration, denoise_steps=cfg.denoise_steps)
-        agent = Agent.from_checkpoint(ckpt, exploration)
-        agent.load_tensors(heads)
+    agent = Agent(policy.model, ckpt.stats, ckpt.policy, exploration)
+    if heads:  # the saved heads have the same names at any T; the model's tensors are the policy's own
+        own = {name: t for name, t in agent.state_dict().items() if name.startswith(MODEL_PREFIX)}
+        agent.load_tensors({**own, **ckpt.extra_weights})
     agent = agent.to(cfg.device)
     return (lambda obs, gen: agent.act(obs, generator=gen)[0][:, :k]), exploration
 
@@ -350,69 +355,150 @@ def run_sweep(cfg: Flags[SweepConfig]) -> dict:
 
 
 # ---------------------------------------------------------------------------- quickstart
+# The VLAs `structrl quickstart --policy` runs, and the cameras their demos and rollouts render (the
+# base camera and the wrist camera). pi0 / pi05 at openpi's sizes from random weights are not a
+# quickstart: `structrl sft --init-from` an imported checkpoint instead.
+QUICKSTART_VLAS = ("pi0-tiny", "pi05-tiny")
+QUICKSTART_CAMERAS = ("base", "hand")
+
+
+@dataclass(frozen=True)
+class QuickstartBudget:
+    """The size of each stage of `structrl quickstart`: what a QuickstartConfig field left None takes."""
+
+    demos: int
+    sft_steps: int
+    eval_episodes: int
+    train_env_steps: int
+    segment_chunks: int | None  # chunks per rollout segment; None: the task preset's
+    segments_per_update: int
+
+
+# The small decoder's: the job README and docs/RESULTS.md report (8.5 min on 2 vCPUs, 50 -> 72 %).
+SMALL_BUDGET = QuickstartBudget(demos=10, sft_steps=2000, eval_episodes=50, train_env_steps=100_000,
+                                segment_chunks=None, segments_per_update=24)  # fmt: skip
+# A tiny VLA's, for about 20 min on this shared 2-core CPU (19 min at a load average of 6-9: demos
+# 3, SFT 1, each evaluation 2-3, PPO 10 of which the run's last evaluation 3), where a rendered
+# rollout worker runs 1-5 env steps/s and a demo with both cameras takes 20-90 s, load dependent: 5
+# demos, 1000 SFT steps of batch 32, 5 held-out episodes per evaluation and 1280 env steps of PPO
+# (4 updates of 8 segments of 8 chunks, the first 2 fitting the fresh critic only). It shows that
+# the job runs with a VLA end to end, not that PPO improves it: two actor updates at the default
+# learning rate move the policy little, the SFT policy may well start at 0 % (it did on seed 0),
+# and 5 episodes give a standard error of up to 22 points.
+VLA_BUDGET = QuickstartBudget(demos=5, sft_steps=1000, eval_episodes=5, train_env_steps=1280,
+                              segment_chunks=8, segments_per_update=8)  # fmt: skip
+VLA_SFT_BATCH = 32  # 47-90 ms a step for pi0-tiny on this machine; the small decoder's is 256
+
+
 @dataclass(frozen=True)
 class QuickstartConfig:
-    """The sizes of each stage of `structrl quickstart` and where it writes."""
+    """The sizes of each stage of `structrl quickstart` and where it writes. A size left None is the
+    policy's (`SMALL_BUDGET` for the small decoder, `VLA_BUDGET` for a VLA)."""
 
     task: str = "PushCube-v1"
-    demos: int = 10
-    sft_steps: int = 2000
-    eval_episodes: int = 50
+    policy: str = SMALL_POLICY
+    """transformer_flow (the small decoder on the state, sized by --model.*) or a tiny VLA:
+    pi0-tiny, pi05-tiny (demos, evaluations and PPO rollouts render the base and hand cameras at
+    the preset's image size; the VLM is frozen)"""
+    demos: int | None = None  # None: 10 (small decoder), 5 (VLA)
+    sft_steps: int | None = None  # None: 2000 (small decoder, batch 256), 1000 (VLA, batch 32)
+    eval_episodes: int | None = None  # None: 50 (small decoder), 5 (VLA)
     # the SFT policy and the fine-tuned one are evaluated on the same eval_episodes seeds from here,
     # disjoint from the demos' seeds (0+) and from the training run's evaluation seeds (100000+)
     heldout_seed: int = 300_000
     videos: int = 2  # of the SFT policy's held-out evaluation
     workers: int = 2  # rollout workers (demos and PPO)
-    train_env_steps: int = 100_000  # 0 skips the RL stage
+    train_env_steps: int | None = None  # None: 100000 (small decoder), 1280 (VLA); 0 skips the RL stage
+    segment_chunks: int | None = None  # chunks per PPO rollout segment; None: the task preset's 32, a VLA 8
+    segments_per_update: int | None = None  # segments per PPO update; None: 24 (small decoder), 8 (VLA)
+    max_episode_steps: int | None = None  # of evaluations and PPO episodes; None: the task preset's
     method: str = "structrl"
     sigma: float | None = None  # the method preset's when None
     seed: int = 0  # of the demos, SFT and PPO: another seed is an independent run of the whole job
     out: str = "runs/quickstart"
-    model: ModelSize = field(default_factory=ModelSize)
+    model: ModelSize = field(default_factory=ModelSize)  # the small decoder's sizes only
 
     def __post_init__(self) -> None:
         if self.task not in TASK_HORIZONS:
             raise ValueError(f"unknown task {self.task!r}; supported: {sorted(TASK_HORIZONS)}")
-        if self.eval_episodes < 1 or self.train_env_steps < 0:
+        if self.policy != SMALL_POLICY and self.policy not in QUICKSTART_VLAS:
+            raise ValueError(f"--policy must be {SMALL_POLICY} or one of {', '.join(QUICKSTART_VLAS)}, "
+                             f"got {self.policy!r}")  # fmt: skip
+        if self.is_vla and self.model != ModelSize():
+            raise ValueError(f"--model.* sizes the small decoder ({SMALL_POLICY}); --policy {self.policy} has its "
+                             f"preset's sizes: leave --model.* out")  # fmt: skip
+        b = self.budget
+        if b.eval_episodes < 1 or b.train_env_steps < 0:
             raise ValueError("eval_episodes must be >= 1 and train_env_steps >= 0")
+
+    @property
+    def is_vla(self) -> bool:
+        return self.policy != SMALL_POLICY
+
+    @property
+    def budget(self) -> QuickstartBudget:
+        """Each stage's size: the fields given, the policy's budget for the rest."""
+        default = VLA_BUDGET if self.is_vla else SMALL_BUDGET
+        given = {f.name: getattr(self, f.name) for f in dataclasses.fields(QuickstartBudget)}
+        return dataclasses.replace(default, **{k: v for k, v in given.items() if v is not None})
+
+
+def _quickstart_train(cfg: QuickstartConfig, ckpt: Path, out_dir: Path) -> ppo_train.TrainConfig:
+    """The PPO stage's run. Its own evaluations (seeds 100000+, for the learning curve): every 5
+    updates on 10 episodes for the small decoder; for a VLA, whose rendered episodes are slow (the
+    run waits for the last), at the start and the end only, on 2, and minibatches of 32 chunk
+    transitions (the learner encodes each one's frames)."""
+    budget = cfg.budget
+    if cfg.is_vla:
+        inner = dict(eval_every=100, eval_episodes=2, checkpoint_every=5, ppo=PPOConfig(minibatch=32))
+    else:
+        inner = dict(eval_every=5, eval_episodes=10, checkpoint_every=10)
+    return ppo_train.TrainConfig(checkpoint=str(ckpt), method=cfg.method, sigma=cfg.sigma, seed=cfg.seed,
+                                 total_env_steps=budget.train_env_steps, workers=cfg.workers,
+                                 segment_chunks=budget.segment_chunks, segments_per_update=budget.segments_per_update,
+                                 max_episode_steps=cfg.max_episode_steps, out_dir=str(out_dir), **inner)  # fmt: skip
 
 
 def run_quickstart(cfg: Flags[QuickstartConfig]) -> dict:
     """The main job on embedded defaults: demos -> few-shot SFT -> evaluation -> a PPO run -> the
-    fine-tuned policy evaluated on the SFT policy's seeds. A stop signal ends the stage in progress
-    as that stage's own command would end, and the later stages do not run; run it again to reuse
-    the demos and resume SFT and training."""
+    fine-tuned policy evaluated on the SFT policy's seeds; with --policy pi0-tiny (or pi05-tiny) a
+    tiny VLA on the base and hand cameras. A stop signal ends the stage in progress as that stage's
+    own command would end, and the later stages do not run; run it again to reuse the demos and
+    resume SFT and training."""
     t0 = time.perf_counter()
     out = Path(cfg.out)
-    demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", cfg.demos, cfg.seed)
+    budget = cfg.budget
+    cameras = QUICKSTART_CAMERAS if cfg.is_vla else ()
+    image_size = VLA_PRESETS[cfg.policy]["vision"].image_size if cfg.is_vla else DemosConfig.image_size
+    demo_dir = default_demo_dir(cfg.task, "pd_ee_delta_pose", budget.demos, cfg.seed, cameras=cameras,
+                                image_size=image_size)  # fmt: skip
     if not (demo_dir / "manifest.json").exists():
-        run_demos(DemosConfig(task=cfg.task, n=cfg.demos, seed=cfg.seed, workers=cfg.workers, out=str(demo_dir)))
+        run_demos(DemosConfig(task=cfg.task, n=budget.demos, seed=cfg.seed, workers=cfg.workers, cameras=cameras,
+                              image_size=image_size, out=str(demo_dir)))  # fmt: skip
     else:
         print(f"reusing demos in {demo_dir}")
+    sft = {"policy": cfg.policy, "batch_size": VLA_SFT_BATCH} if cfg.is_vla else {"model": cfg.model}
     ckpt = run_sft(
         SFTConfig(
             demos=str(demo_dir),
             out_dir=str(out / "sft" / cfg.task),
-            steps=cfg.sft_steps,
-            checkpoint_every=max(1, cfg.sft_steps // 2),
+            steps=budget.sft_steps,
+            checkpoint_every=max(1, budget.sft_steps // 2),
             seed=cfg.seed,
-            model=cfg.model,
+            **sft,
         )
     )
-    heldout = dict(episodes=cfg.eval_episodes, seed=cfg.heldout_seed)
+    heldout = dict(episodes=budget.eval_episodes, seed=cfg.heldout_seed, max_episode_steps=cfg.max_episode_steps)
     report = run_eval(EvalConfig(checkpoint=str(ckpt), videos=cfg.videos, out=str(out / "eval" / f"{cfg.task}.json"),
                                  **heldout))  # fmt: skip
-    if cfg.train_env_steps > 0:
-        train = ppo_train.TrainConfig(checkpoint=str(ckpt), method=cfg.method, sigma=cfg.sigma, seed=cfg.seed,
-                                      total_env_steps=cfg.train_env_steps, workers=cfg.workers, eval_every=5,
-                                      eval_episodes=10, checkpoint_every=10, out_dir=str(out / "train"))  # fmt: skip
-        summary = run_train(train)
+    if budget.train_env_steps > 0:
+        summary = run_train(_quickstart_train(cfg, ckpt, out / "train"))
         run_plot(PlotConfig(runs=(summary["run_dir"],), out=str(out / "plots" / "learning_curve.png"),
                             title=f"{cfg.method} on {cfg.task}"))  # fmt: skip
         tuned = run_eval(EvalConfig(checkpoint=summary["checkpoint"], out=str(out / "eval" / f"{cfg.task}-ppo.json"),
                                     **heldout))  # fmt: skip
         report = {"sft": report, "ppo": tuned, "train": summary}
-        n = cfg.eval_episodes
+        n = budget.eval_episodes
         a, b = report["sft"]["success_at_end"], tuned["success_at_end"]
         line = (f"{cfg.task} on the same {n} held-out seeds ({cfg.heldout_seed}+): SFT {100 * a:.0f} % "
                 f"(+- {100 * binomial_se(a, n):.0f}), after {summary['env_steps']} env steps of {cfg.method} PPO "
