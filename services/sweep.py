@@ -263,6 +263,21 @@ def _evals(run_dir: Path) -> list[dict]:
     return sorted(by_version.values(), key=lambda r: r["env_steps"])
 
 
+def paired_against(start: dict, run: dict) -> dict | None:
+    """A run's held-out evaluation against its starting checkpoint's on the same seeds (both
+    `structrl eval` reports): the start's success, the seeds only the start / only the run solved,
+    and McNemar's exact p. None when the two evaluated other seeds."""
+    from structrl.stats import mcnemar_exact
+
+    a = {e["seed"]: e["success_at_end"] for e in start["episodes"]}
+    b = {e["seed"]: e["success_at_end"] for e in run["episodes"]}
+    if set(a) != set(b):
+        return None
+    seeds = sorted(a)
+    test = mcnemar_exact([a[k] for k in seeds], [b[k] for k in seeds])
+    return {"start": start["success_at_end"], "only_start": test["only_a"], "only_run": test["only_b"], "p": test["p"]}
+
+
 def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5, 0.8)) -> dict | None:
     """An arm's measures over its finished seeds: training-time curve ends, held-out success with
     its bootstrap interval over seeds, env steps to each threshold (mean and interval over the
@@ -289,6 +304,9 @@ def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5
         # ci: over seeds (percentile bootstrap); se: the binomial standard error of all episodes pooled
         out["heldout"] = {"values": vals, "mean": mean, "ci": bootstrap_ci(vals), "episodes": n,
                           "se": binomial_se(mean, n * len(vals))}  # fmt: skip
+        start = Path(arm.checkpoint) / "heldout.json"
+        if start.exists():
+            out["heldout"]["vs_start"] = [paired_against(json.loads(start.read_text()), h) for h in held]
     sig = []
     for d in runs:
         lines = (d / "history.jsonl").read_text().splitlines() if (d / "history.jsonl").exists() else []

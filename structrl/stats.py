@@ -10,6 +10,8 @@ two-sample test, on plain numpy (no IO).
   counted, not imputed).
 - `welch_t(a, b)`: Welch's unequal-variance t statistic, its degrees of freedom and two-sided p.
 - `binomial_se(p, n)`: the standard error of a success rate measured on n episodes.
+- `mcnemar_exact(a, b)`: two policies' successes on the same episodes (seeds) compared pairwise:
+  the episodes only one of them solved, and the exact two-sided binomial p-value on them.
 """
 
 from __future__ import annotations
@@ -83,6 +85,19 @@ def welch_t(a: Sequence[float], b: Sequence[float]) -> dict:
     t = (x.mean() - y.mean()) / math.sqrt(vx + vy)
     df = (vx + vy) ** 2 / (vx**2 / (x.size - 1) + vy**2 / (y.size - 1))
     return {"t": float(t), "df": float(df), "p": float(2 * student_t.sf(abs(t), df))}
+
+
+def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> dict:
+    """McNemar's exact test of two policies evaluated on the same episodes: `only_a` / `only_b`
+    count the episodes one solved and the other did not; under "equally good" each such episode is
+    a fair coin, so p = min(1, 2 P[Binomial(n, 1/2) <= min(only_a, only_b)]) with n their sum."""
+    x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if x.shape != y.shape or x.ndim != 1:
+        raise ValueError(f"mcnemar_exact needs two equal-length 1-D sequences, got {x.shape} and {y.shape}")
+    only_a, only_b = int((x & ~y).sum()), int((~x & y).sum())
+    n, k = only_a + only_b, min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n if n else 1.0
+    return {"only_a": only_a, "only_b": only_b, "p": min(1.0, 2 * tail)}
 
 
 def binomial_se(p: float, n: int) -> float:

@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from structrl.stats import binomial_se, bootstrap_ci, steps_to_threshold, steps_to_threshold_ci, welch_t
+from structrl.stats import (
+    binomial_se,
+    bootstrap_ci,
+    mcnemar_exact,
+    steps_to_threshold,
+    steps_to_threshold_ci,
+    welch_t,
+)
 
 
 def test_steps_to_threshold_is_the_first_evaluation_at_or_above_it():
@@ -97,3 +104,23 @@ def test_chunk_noise_stats_against_a_slow_loop_and_the_ar1_law():
                for i in range(3) for k in range(1, 4)) / 9  # fmt: skip
     assert small["jerk_executed"] == pytest.approx(jerk)
     assert math.isnan(chunk_noise_stats(cl, cl, names)["noise_lag1_pos"])
+
+
+def test_mcnemar_exact_against_hand_cases_and_scipys_binomial_test():
+    from scipy.stats import binomtest
+
+    # 11 episodes solved by b only, none by a only: p = 2 / 2**11
+    a = [True] * 20 + [False] * 30
+    b = [True] * 31 + [False] * 19
+    assert mcnemar_exact(a, b) == {"only_a": 0, "only_b": 11, "p": pytest.approx(2 / 2**11)}
+    assert mcnemar_exact(a, a) == {"only_a": 0, "only_b": 0, "p": 1.0}
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x, y = rng.random(50) < 0.5, rng.random(50) < 0.6
+        r = mcnemar_exact(x, y)
+        n = r["only_a"] + r["only_b"]
+        assert r["only_a"] == int((x & ~y).sum()) and r["only_b"] == int((~x & y).sum())
+        if n:
+            assert r["p"] == pytest.approx(binomtest(r["only_a"], n, 0.5).pvalue)
+    with pytest.raises(ValueError, match="equal-length"):
+        mcnemar_exact([True], [True, False])

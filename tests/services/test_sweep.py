@@ -134,3 +134,17 @@ def test_a_sweep_runs_trains_and_evaluates_then_skips_what_finished(tmp_path, sf
     assert third.returncode == 0, third.stderr[-3000:]
     assert "1 run(s) done now" in third.stdout and "it    1" not in third.stdout
     assert (data / "heldout.json").exists() and (data / "history.jsonl").read_text() == history
+
+
+def test_a_run_is_paired_with_its_start_on_the_same_seeds():
+    from services.sweep import paired_against
+
+    def report(wins: list[bool], seed: int = 300_000) -> dict:
+        return {"success_at_end": sum(wins) / len(wins),
+                "episodes": [{"seed": seed + i, "success_at_end": w} for i, w in enumerate(wins)]}  # fmt: skip
+
+    start = report([True, True, False, False, False, False])
+    run = report([True, False, True, True, True, False])
+    # seed 1 solved by the start only; seeds 2-4 by the run only: p = 2 * P[Bin(4, 1/2) <= 1] = 10 / 16
+    assert paired_against(start, run) == {"start": 2 / 6, "only_start": 1, "only_run": 3, "p": 10 / 16}
+    assert paired_against(start, report([True] * 6, seed=0)) is None  # other seeds: nothing to pair
