@@ -5,6 +5,9 @@ ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 bash scripts/setup.sh
 .venv/bin/ruff check .
-# The slower end-to-end tests (marked slow) are left out unless the arguments select them: a
-# later -m replaces this one, so `bash scripts/test.sh -m "slow or not slow"` (what CI runs) runs all.
+# The slower end-to-end tests (marked slow) are left out, unless STRUCTRL_TEST_ALL=1 (which .ci/run
+# sets) or the arguments select them (a later -m replaces this one).
+if [ "${STRUCTRL_TEST_ALL:-0}" = 1 ]; then
+  exec .venv/bin/python -m pytest "$@"
+fi
 exec .venv/bin/python -m pytest -m "not slow" "$@"
