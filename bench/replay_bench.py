@@ -14,7 +14,8 @@ per-record msgpack layout (loaded from a git commit and measured in the same run
              (structrl/algos/awac.py) in alternating rounds (wall-clock and CPU-time ratios);
              critic + actor
   images     two cameras (obs_images/<camera> and next_obs_images/<camera>: four images per
-             transition) at 64x64 and 224x224, PNG and JPEG quality 90: bytes per transition in Redis,
+             transition) at 64x64 and 224x224, Zstandard, PNG and JPEG quality 90 (--image-codecs):
+             bytes per transition in Redis,
              encode and decode time per image, ingest/s, sample 256 p50 / p99 with 1 and 2 decode
              threads; frames rendered by ManiSkill (PickCube-v1, the base camera and the render camera)
              or, with --images synthetic, drawn; at 64x64 the learner loop draw(256) + critic update
@@ -318,7 +319,9 @@ def images_section(client, args, rng, ckpt: str) -> dict:
     for size in (64, 224):
         frames = _frames(args.images, size, 64, rng)
         n = args.image_transitions
-        for codec_name, codec in (("png", ImageCodec("png")), ("jpeg90", ImageCodec("jpeg", 90))):
+        for codec_name in args.image_codecs.split(","):
+            fmt, _, quality = codec_name.partition("@")
+            codec = ImageCodec(fmt, int(quality)) if quality else ImageCodec(fmt)
             for fields in ("obs+next", "obs") if size == 64 else ("obs+next",):
                 key = f"{size}x{size}/{codec_name}/{fields}"
                 rows = _rows(rng, n)
@@ -328,7 +331,7 @@ def images_section(client, args, rng, ckpt: str) -> dict:
                     if fields == "obs+next":
                         rows[f"next_obs_images/{cam}"] = f[(idx + 1) % 64]
                 codecs = {"base": codec, "hand": codec}
-                name = f"img-{size}-{codec_name}-{fields.replace('+', '-')}"
+                name = f"img-{size}-{codec_name.replace('@', '')}-{fields.replace('+', '-')}"
                 online = ReplayBuffer(client, f"{name}-online", capacity=n, image_codecs=codecs, decode_threads=2)
                 demo = ReplayBuffer(client, f"{name}-demo", capacity=n, image_codecs=codecs, decode_threads=2)
                 t0 = time.perf_counter()
@@ -383,6 +386,7 @@ def main() -> None:
     ap.add_argument("--http-batches", type=int, default=40)
     ap.add_argument("--images", choices=("maniskill", "synthetic"), default="maniskill")
     ap.add_argument("--image-transitions", type=int, default=1024)
+    ap.add_argument("--image-codecs", default="zstd,png,jpeg@90", help="comma-separated; jpeg@Q: JPEG at quality Q")
     ap.add_argument("--image-draws", type=int, default=200)
     ap.add_argument("--image-seconds", type=float, default=15.0, help="per configuration: at least 10 draws")
     ap.add_argument(

@@ -72,9 +72,9 @@ class TrainConfig:
     # segments (of segment_chunks chunks) per PPO update: 24 x 32 chunks = 768 chunk transitions;
     # 8 (256 transitions) left the gradient noise-dominated on PushCube (docs/RESULTS.md)
     segments_per_update: int = 24
-    # how a VLA segment's frames travel through the rollout queue: png (lossless files, about 40 %
-    # of the raw bytes of rendered 64 px frames, bench/vla_ppo_cost.py) or raw (no encoding cost)
-    rollout_images: str = "png"
+    # how a VLA segment's frames travel through the rollout queue: zstd or png (lossless files;
+    # zstd decodes >10x faster for the same bytes, bench/replay_bench.py) or raw (no encoding cost)
+    rollout_images: str = "zstd"
 
     total_env_steps: int = 20_000
     max_iterations: int | None = None

@@ -5,8 +5,8 @@ runs it as a Ray actor (restarted by Ray when it dies). Each worker owns its env
 CPU process per worker, or a GPU-vectorised env), pulls weights whenever a newer version is
 published, and pushes each segment (`Segment.to_arrays()`) tagged with the version that
 produced it. The env observes what the policy reads (`Agent.observe_in`): a VLA's cameras at its
-image size in the rgb mode, whose frames and prompt go into each segment (the frames as PNG files
-through the queue unless `rollout_images="raw"`). While Redis is unreachable it waits
+image size in the rgb mode, whose frames and prompt go into each segment (the frames as Zstandard
+files through the queue unless `rollout_images` says png or raw). While Redis is unreachable it waits
 (`RedisRetry`) with the segment in hand and goes on when Redis is back.
 """
 
@@ -26,14 +26,14 @@ from structrl.checkpoint import load_task_checkpoint
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 from structrl.rollout import SegmentCollector
 
-ROLLOUT_IMAGES = ("png", "raw")  # how a segment's frames travel through the rollout queue
+ROLLOUT_IMAGES = ("zstd", "png", "raw")  # how a segment's frames travel through the rollout queue
 
 
 def rollout_image_codec(rollout_images: str) -> ImageCodec | None:
     """The rollout queue's codec for `rollout_images` (None: raw); ValueError naming the choices."""
     if rollout_images not in ROLLOUT_IMAGES:
         raise ValueError(f"rollout_images must be one of {list(ROLLOUT_IMAGES)}, got {rollout_images!r}")
-    return ImageCodec("png") if rollout_images == "png" else None
+    return None if rollout_images == "raw" else ImageCodec(rollout_images)
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class WorkerConfig:
     checkpoint: str  # the SFT checkpoint the run starts from (architecture, normalisation)
     env: EnvSpec  # task, horizon, reward, backend; the observation is the policy's (Agent.observe_in)
     task: str | None = None  # a multi-task checkpoint's task (default: its first)
-    rollout_images: str = "png"
+    rollout_images: str = "zstd"
     exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
     segment_chunks: int = 32
     max_staleness: int = 1

@@ -3,12 +3,17 @@
 A transition's images are fields named `obs_images/<camera>` and `next_obs_images/<camera>`
 (the observation's `images` map flattened like `obs_state`), each uint8 [H, W, 3] RGB. The
 replay stores every such field compressed with its camera's `ImageCodec`:
-- `png`: lossless (decoded bytes equal the input), zlib level 1 (decoding costs the same at any
-  level; level 1 encodes several times faster than the default 6 for ~15 % more bytes);
+- `zstd` (the default): lossless, the raw RGB bytes compressed with Zstandard at level 3. On
+  rendered ManiSkill scenes it stores as few bytes as PNG at 64x64 and fewer at 224x224, and
+  decodes 6x faster than JPEG and more than 10x faster than PNG (docs/RESULTS.md, Replay): a
+  sampler of image transitions is bound by decoding, so this is the learner's codec;
+- `png`: lossless, zlib level 1 (decoding costs the same at any level; level 1 encodes several
+  times faster than the default 6 for ~15 % more bytes), for files any image tool opens;
 - `jpeg` at a `quality` from 1 to 100: lossy, 4:4:4 chroma (no subsampling, which costs small
   images their colour edges). At quality 90 the tests hold smooth rendered scenes to a PSNR of
   at least 35 dB; lower qualities give fewer bytes and more error.
-The files are standard PNG / JPEG (RGB), readable by any image library. Codec and quality are
+The files are standard Zstandard frames (the image's shape is in the schema) or PNG / JPEG (RGB)
+files, readable by any image library. Codec and quality are
 part of the buffer's schema, so every writer of a buffer encodes a camera the same way and a
 reader learns how to decode from Redis. Decoding never runs anything a stored value names: the
 format is the one of the schema, checked against the file's signature.
@@ -17,6 +22,7 @@ format is the one of the schema, checked against the file's signature.
 from __future__ import annotations
 
 import re
+import threading
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -29,8 +35,19 @@ from structrl.transitions import NEXT_OBS_IMAGES, OBS_IMAGES
 from structrl.vla_fields import CAMERA_NAME
 
 IMAGE_FIELD = re.compile(f"(?:{re.escape(OBS_IMAGES)}|{re.escape(NEXT_OBS_IMAGES)})(?P<camera>{CAMERA_NAME.pattern})")
-_SIGNATURES = {"png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
+_SIGNATURES = {"zstd": b"\x28\xb5\x2f\xfd", "png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 PNG_LEVEL = 1
+ZSTD_LEVEL = 3  # levels 1-9 decode at the same speed; 3 encodes fast and within 3 % of 9's bytes
+_zstd = threading.local()  # a Zstandard (de)compressor is not thread safe: one per thread
+
+
+def _zstd_codec(kind: str):
+    import zstandard
+
+    if not hasattr(_zstd, kind):
+        make = (lambda: zstandard.ZstdCompressor(level=ZSTD_LEVEL)) if kind == "c" else zstandard.ZstdDecompressor
+        setattr(_zstd, kind, make())
+    return getattr(_zstd, kind)
 
 
 def image_camera(field: str) -> str | None:
@@ -41,32 +58,41 @@ def image_camera(field: str) -> str | None:
 
 @dataclass(frozen=True)
 class ImageCodec:
-    """How one camera's images are stored: `png` (lossless) or `jpeg` at `quality` (lossy)."""
+    """How one camera's images are stored: `zstd` or `png` (lossless), or `jpeg` at `quality` (lossy)."""
 
-    format: Literal["png", "jpeg"] = "png"
+    format: Literal["zstd", "png", "jpeg"] = "zstd"
     quality: int = 90  # jpeg only: 1 (smallest, most error) to 100
 
     def __post_init__(self) -> None:
         if self.format not in _SIGNATURES:
-            raise ValueError(f"image codec must be 'png' or 'jpeg', got {self.format!r}")
+            raise ValueError(f"image codec must be one of {list(_SIGNATURES)}, got {self.format!r}")
         if not 1 <= self.quality <= 100:
             raise ValueError(f"jpeg quality must lie in [1, 100], got {self.quality}")
 
     @property
     def lossless(self) -> bool:
-        return self.format == "png"
+        return self.format != "jpeg"
 
     def describe(self) -> list:
-        """The schema's text for this codec: ["png"] or ["jpeg", quality]."""
-        return ["png"] if self.lossless else ["jpeg", self.quality]
+        """The schema's text for this codec: ["zstd"], ["png"] or ["jpeg", quality]."""
+        return [self.format] if self.lossless else ["jpeg", self.quality]
 
     @classmethod
     def parse(cls, text: Sequence) -> ImageCodec:
-        return cls("png") if list(text) == ["png"] else cls("jpeg", int(text[1]))
+        text = list(text)
+        if text in (["zstd"], ["png"]):
+            return cls(text[0])
+        if len(text) == 2 and text[0] == "jpeg":
+            return cls("jpeg", int(text[1]))
+        raise ValueError(f"{text!r} is not an image codec (['zstd'], ['png'] or ['jpeg', quality])")
 
     def encode(self, image: np.ndarray) -> bytes:
-        """One uint8 [H, W, 3] RGB image as PNG or JPEG bytes."""
-        import cv2  # only buffers with cameras need OpenCV
+        """One uint8 [H, W, 3] RGB image as a Zstandard frame, PNG or JPEG bytes."""
+        if self.format == "zstd":
+            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+                raise SerializationError(f"an image must be uint8 [H, W, 3], got {image.dtype} {list(image.shape)}")
+            return _zstd_codec("c").compress(np.ascontiguousarray(image).data)
+        import cv2  # only buffers with PNG or JPEG cameras need OpenCV
 
         bgr = np.ascontiguousarray(image[..., ::-1])  # OpenCV writes BGR; the file holds RGB
         if self.lossless:
@@ -80,12 +106,31 @@ class ImageCodec:
         return buf.tobytes()
 
     def decode(self, data: bytes | memoryview, shape: tuple[int, ...], name: str) -> np.ndarray:
-        """The uint8 [H, W, 3] RGB image of `data`; SerializationError naming `name` unless it is this
-        codec's format at `shape`."""
-        import cv2
-
+        """The uint8 [H, W, 3] RGB image of `data` (read-only for zstd); SerializationError naming
+        `name` unless it is this codec's format at `shape`. A Zstandard frame must declare exactly
+        the image's size before anything is decompressed, so a corrupt or hostile value cannot make
+        the sampler allocate more than one image."""
         if bytes(data[: len(_SIGNATURES[self.format])]) != _SIGNATURES[self.format]:
             raise SerializationError(f"field {name!r}: stored bytes are not a {self.format} image")
+        if self.format == "zstd":
+            import zstandard
+
+            size = int(np.prod(shape))
+            try:
+                declared = zstandard.frame_content_size(data)
+                if declared < 0:
+                    raise SerializationError(f"field {name!r}: stored zstd image declares no size (corrupt?)")
+                if declared != size:
+                    raise SerializationError(f"field {name!r}: stored image of {declared} bytes is not "
+                                             f"{list(shape)} ({size} bytes; corrupt?)")  # fmt: skip
+                raw = _zstd_codec("d").decompress(data, max_output_size=size)
+            except zstandard.ZstdError as e:
+                raise SerializationError(f"field {name!r}: stored zstd image is corrupt ({e})") from None
+            if len(raw) != size:
+                raise SerializationError(f"field {name!r}: decoded {len(raw)} bytes, not {list(shape)} (corrupt?)")
+            return np.frombuffer(raw, np.uint8).reshape(shape)
+        import cv2
+
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
         if image is None or image.shape != tuple(shape):
             got = None if image is None else list(image.shape)
@@ -106,12 +151,13 @@ def decode_frames(codec: ImageCodec, data: bytes | memoryview, shape: tuple[int,
     if len(shape) != 4 or shape[-1] != 3 or min(shape) < 1:
         raise SerializationError(f"field {name!r}: frames of shape {list(shape)} are not [K>=1, H, W, 3]")
     k, h, w, _ = shape
-    return codec.decode(data, (k * h, w, 3), name).reshape(shape)
+    frames = codec.decode(data, (k * h, w, 3), name).reshape(shape)
+    return frames if frames.flags.writeable else frames.copy()
 
 
 class ImageCoder:
-    """Encodes and decodes the image fields of a schema, on `threads` threads (OpenCV releases the
-    GIL while it works, so a sampler decoding a minibatch on two threads takes about half as long).
+    """Encodes and decodes the image fields of a schema, on `threads` threads (Zstandard and OpenCV
+    release the GIL while they work, so a sampler decoding a minibatch on two threads takes about half as long).
 
     One stored value per transition holds all its images. The images of a transition that share a
     codec and a shape (two cameras, observation and next observation) are stacked vertically into

@@ -11,7 +11,7 @@ losses never see data from a policy too far from the one being updated.
 
 Frames (uint8 arrays [K, H, W, 3]: a VLA segment's `images/<camera>` and `final_images/<camera>`)
 travel raw, or with `image_codec` as one lossless image file per array (the replay's
-`ImageCodec`, PNG: `services.store.images.encode_frames`); the meta map's `frames` entry names
+`ImageCodec`, Zstandard by default: `services.store.images.encode_frames`); the meta map's `frames` entry names
 those arrays with their shapes and codec, and the learner's pop gives back the exact frames.
 Only lossless codecs are taken: PPO scores each chunk under the frames the policy acted on, and a
 lossy copy would move the ratio away from 1 before any update. A pop reads each batch's tags and

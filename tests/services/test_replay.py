@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 import redis
 import torch
+import zstandard
 
 from services.store import (
     ImageCodec,
@@ -321,13 +322,23 @@ def test_image_field_names():
 
 
 @pytest.mark.parametrize("size", [64, 224])
-def test_codecs_round_trip_png_exactly_and_jpeg_within_its_stated_error(size):
+def test_codecs_round_trip_zstd_and_png_exactly_and_jpeg_within_its_stated_error(size):
     rng = np.random.default_rng(size)
     frames = [_scene(rng, size, i) for i in range(6)]
+    assert ImageCodec() == ImageCodec("zstd")  # the default
     for frame in frames:
         data = ImageCodec("png").encode(frame)
         assert data[:4] == b"\x89PNG"
         np.testing.assert_array_equal(ImageCodec("png").decode(data, frame.shape, "f"), frame)
+        data = ImageCodec("zstd").encode(frame)
+        assert data[:4] == b"\x28\xb5\x2f\xfd" and len(data) < frame.nbytes  # a Zstandard frame, compressed
+        assert zstandard.ZstdDecompressor().decompress(data) == frame.tobytes()  # any zstd reader's bytes
+        np.testing.assert_array_equal(ImageCodec("zstd").decode(data, frame.shape, "f"), frame)
+    for text in (["zstd"], ["png"], ["jpeg", 75]):
+        assert ImageCodec.parse(text).describe() == text
+    for text in (["webp"], ["zstd", 3], ["jpeg"], []):
+        with pytest.raises(ValueError, match="not an image codec"):
+            ImageCodec.parse(text)
     by_quality = {}
     for q in (50, 75, 90):
         codec = ImageCodec("jpeg", q)
@@ -346,6 +357,28 @@ def test_codecs_round_trip_png_exactly_and_jpeg_within_its_stated_error(size):
         ImageCodec("jpeg", 0)
     with pytest.raises(ValueError, match="png"):
         ImageCodec("webp")  # type: ignore[arg-type]
+
+
+def test_a_zstd_image_must_declare_its_exact_size_before_it_is_decompressed():
+    """A stored value that is not this image's Zstandard frame is an error naming the field, and a
+    frame declaring a huge size (a decompression bomb) is refused before anything is allocated."""
+    frame = _scene(np.random.default_rng(0), 32, 1)
+    codec = ImageCodec("zstd")
+    good = codec.encode(frame)
+    with pytest.raises(SerializationError, match=r"'obs_images/base'.*not a zstd image"):
+        codec.decode(ImageCodec("png").encode(frame), frame.shape, "obs_images/base")
+    with pytest.raises(SerializationError, match=r"'f'.*3072 bytes is not \[16, 32, 3\]"):
+        codec.decode(good, (16, 32, 3), "f")
+    bomb = zstandard.ZstdCompressor().compress(bytes(1 << 24))  # 16 MB of zeros in a few hundred bytes
+    with pytest.raises(SerializationError, match=r"'f'.*16777216 bytes is not \[32, 32, 3\]"):
+        codec.decode(bomb, frame.shape, "f")
+    unsized = zstandard.ZstdCompressor(write_content_size=False).compress(frame.tobytes())
+    with pytest.raises(SerializationError, match=r"'f'.*declares no size"):
+        codec.decode(unsized, frame.shape, "f")
+    with pytest.raises(SerializationError, match=r"'f'.*corrupt"):
+        codec.decode(good[:-8], frame.shape, "f")
+    with pytest.raises(SerializationError, match=r"uint8 \[H, W, 3\]"):
+        codec.encode(frame.astype(np.float32))
 
 
 def test_images_of_a_transition_stacked_in_one_file_decode_as_each_would_alone():
@@ -379,9 +412,10 @@ def _image_rows(ids: list[int], size: int, rng: np.random.Generator) -> dict[str
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-def test_image_transitions_round_trip_with_their_records_through_mixed_draws(redis_client, threads):
+@pytest.mark.parametrize("lossless", ["zstd", "png"])
+def test_image_transitions_round_trip_with_their_records_through_mixed_draws(redis_client, threads, lossless):
     rng = np.random.default_rng(threads)
-    codecs = {"base": ImageCodec("png"), "wrist": ImageCodec("jpeg", 90)}
+    codecs = {"base": ImageCodec(lossless), "wrist": ImageCodec("jpeg", 90)}
     online = ReplayBuffer(redis_client, "i-online", capacity=12, image_codecs=codecs, decode_threads=threads)
     demo = ReplayBuffer(redis_client, "i-demo", capacity=12, image_codecs=codecs, decode_threads=threads)
     written = _image_rows(list(range(20)), 64, rng)  # wraps: ids 8..19 stay
@@ -400,12 +434,13 @@ def test_image_transitions_round_trip_with_their_records_through_mixed_draws(red
     for k, d in shift.items():
         assert np.all(batch[k][:, 2, 2, 0] == (ids + d) % 256), k  # each image belongs to its row's record
     online_rows = {i: j for j, i in enumerate(range(20))}
-    for j in range(32):  # PNG exact, JPEG within its error
+    for j in range(32):  # zstd and PNG exact, JPEG within its error
         i = int(ids[j])
         np.testing.assert_array_equal(batch["obs_images/base"][j], written["obs_images/base"][online_rows[i]])
         assert _psnr(batch["obs_images/wrist"][j], written["obs_images/wrist"][online_rows[i]]) >= 35.0
     # a writer with another codec for a camera is refused, naming it
-    other = ReplayBuffer(redis_client, "i-online", capacity=12, image_codecs={"wrist": ImageCodec("jpeg", 50)})
+    jpeg50 = {**codecs, "wrist": ImageCodec("jpeg", 50)}
+    other = ReplayBuffer(redis_client, "i-online", capacity=12, image_codecs=jpeg50)
     with pytest.raises(ValueError, match=r"'next_obs_images/wrist'.*jpeg.*50"):
         other.add(_image_rows([50], 64, rng))
     with pytest.raises(ValueError, match=r"uint8 \[H, W, 3\]"):

@@ -1,5 +1,5 @@
 """PPO with a pi0 / pi0.5 on real parts: rollout segments carry the frames by camera and the prompt
-and come back from the Redis rollout queue exactly (PNG or raw); the learner, reading them back,
+and come back from the Redis rollout queue exactly (zstd, PNG or raw); the learner, reading them back,
 replays the rollout's log-prob and trains the action expert, never the frozen VLM; and
 `structrl sft --policy pi0-tiny`, `structrl train` (local Ray, a local redis-server, rendered
 ManiSkill cameras) and `structrl eval` of the run's checkpoint run end to end."""
@@ -93,13 +93,13 @@ def test_a_vla_segment_carries_frames_and_prompt_and_comes_back_from_the_queue_e
     assert np.flatnonzero(seg.done | seg.truncated).tolist() == [1]
     assert seg.images["base"].std() > 0 and not np.array_equal(seg.images["base"], seg.images["hand"])
     sizes = {}
-    for name, codec in (("png", ImageCodec("png")), ("raw", None)):
+    for name, codec in (("zstd", ImageCodec("zstd")), ("png", ImageCodec("png")), ("raw", None)):
         queue = RolloutQueue(redis_client, f"vla-{name}", max_staleness=1, image_codec=codec)
         queue.push(seg.to_arrays(), version=0, worker_id="w")
         sizes[name] = len(redis_client.lindex(f"structrl:run:vla-{name}:rollouts:queue", 0))
         [batch] = queue.pop(current_version=0, max_items=1, timeout=1.0)
         _assert_same(Segment.from_arrays(batch.arrays), seg)
-    assert sizes["png"] != sizes["raw"]  # the frames travelled as files in one and raw in the other
+    assert sizes["raw"] not in (sizes["png"], sizes["zstd"])  # the frames travelled as files, or raw
 
 
 def test_bad_segment_frames_and_prompts_are_errors_naming_the_field(checkpoints, env, redis_client):
