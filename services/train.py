@@ -40,6 +40,7 @@ from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.metrics import write_ray_discovery
 from services.presets import TASKS, method
 from services.process import StopSignals, init_process, keep_signal_handlers, stop_on_signals
+from services.provenance import with_source
 from services.rollout.worker import RolloutWorker, WorkerConfig, rollout_image_codec
 from services.store import RunRegistry, WeightStore, connect, local_redis_server
 from services.store.keys import run_key
@@ -237,7 +238,8 @@ class Trainer:
             registry.create(self.run_id, config_json)
         self._registry = registry
         registry.set_status(self.run_id, "running")
-        (self.run_dir / "config.json").write_text(json.dumps(config_json, indent=2))
+        config_path = self.run_dir / "config.json"  # with the source commit of every start
+        config_path.write_text(json.dumps(with_source(config_json, config_path), indent=2))
 
         gpu = 1 if _cluster_has_gpu() else 0
         sim_gpu = cfg.sim_backend == "gpu" or (cfg.sim_backend == "auto" and gpu)

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
+from services.provenance import source_revision
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
 from services.train import TrainConfig, Trainer, train
@@ -82,6 +83,9 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert [e["version"] for e in evals] == [0, 2, 3, 4, 5, 7]
     assert resumed["version"] > summary["version"]
     assert resumed["env_steps"] == sum(h["batch_env_steps"] for h in history)
+    # config.json names the source of both starts
+    source = json.loads((run_dir / "config.json").read_text())["source"]
+    assert len(source) == 2 and source[0]["commit"] == source[1]["commit"] == source_revision()["commit"]
 
 
 def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_checkpoint, redis_url, ray_local):
