@@ -188,15 +188,12 @@ def eval_act(cfg: EvalConfig, ckpt, policy: FlowPolicy):
     k = cfg.execute_steps
     if cfg.explore is None:
         return (lambda obs, gen: policy.act(obs, generator=gen)[:, :k]), None
-    from services.presets import method
-    from structrl.agent import MODEL_PREFIX, Agent, ExplorationSpec
+    from services.presets import checkpoint_exploration
+    from structrl.agent import MODEL_PREFIX, Agent, saved_exploration
 
-    saved = ckpt.extra.get("exploration")
-    saved = ExplorationSpec.from_dict(saved) if saved else None
-    exploration = method(cfg.explore, cfg.sigma, stats=ckpt.stats)
-    if saved is not None and saved.method == cfg.explore and cfg.sigma is None:
-        exploration = saved  # the trained run's own scales and noise head
-    heads = bool(ckpt.extra_weights) and saved == exploration  # what `Agent.from_checkpoint` loads
+    # a trained run's own scales and noise head when it saved this method and no --sigma is given
+    exploration = checkpoint_exploration(ckpt, cfg.explore, cfg.sigma)
+    heads = bool(ckpt.extra_weights) and saved_exploration(ckpt) == exploration  # as `Agent.from_checkpoint`
     steps = exploration.denoise_steps or ckpt.policy.denoise_steps
     if cfg.denoise_steps is not None and cfg.denoise_steps != steps:
         exploration = dataclasses.replace(exploration, denoise_steps=cfg.denoise_steps)
