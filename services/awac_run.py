@@ -54,6 +54,8 @@ class AWACOptions:
     keep_versions: int | None = AWACLearnerConfig.keep_versions  # weight versions kept in Redis; None: every one
     actor_lr: float = AWACUpdateConfig.actor_lr
     critic_lr: float = AWACUpdateConfig.critic_lr
+    # a frozen VLA's pooled features of drawn transitions kept in the learner's memory (0: none)
+    feature_cache_bytes: int = AWACUpdateConfig.feature_cache_bytes
     gamma: float = AWACConfig.gamma
     device: str = AWACLearnerConfig.device
     # draw the next minibatch during each update (same rows, one update earlier): for image replays
@@ -150,7 +152,8 @@ def _start(cmd: AWACRunConfig) -> AWACService:
         raise ValueError("the AWAC learner reads the inference server's Redis: give --redis-url or set REDIS_URL")
     cfg = AWACLearnerConfig(
         checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), task=cmd.task, method=cmd.method, sigma=cmd.sigma,
-        awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr),
+        awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr,
+                              feature_cache_bytes=cmd.feature_cache_bytes),
         batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, min_transitions=cmd.min_transitions,
         publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
         device=cmd.device, seed=cmd.seed, metrics_port=cmd.metrics_port, prefetch=cmd.prefetch,

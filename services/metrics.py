@@ -290,6 +290,8 @@ class AWACMetrics:
     samples_per_insert: Gauge
     max_samples_per_insert: Gauge
     min_size: Gauge
+    feature_cache_bytes: Gauge
+    feature_cache_hits: Gauge  # labels: result (hit, miss)
 
     @classmethod
     def create(cls) -> AWACMetrics:
@@ -348,6 +350,11 @@ class AWACMetrics:
                 "structrl_awac_max_samples_per_insert", "The rate limiter's bound on samples per insert", registry=r
             ),
             min_size=Gauge("structrl_awac_rate_limit_min_size", "Transitions stored before the first draw", registry=r),
+            feature_cache_bytes=Gauge("structrl_awac_feature_cache_bytes",
+                                      "Bytes of a frozen VLA's pooled features kept by transition", registry=r),
+            feature_cache_hits=Gauge("structrl_awac_feature_cache_lookups",
+                                     "Pooled-feature lookups since the learner started, by result", ["result"],
+                                     registry=r),
         )  # fmt: skip
 
 

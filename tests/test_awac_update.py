@@ -177,6 +177,75 @@ def test_a_vla_update_equals_the_reference_and_trains_the_expert_and_not_a_froze
         assert name in moved, name
 
 
+def _counting_encodes(learner: AWACLearner) -> list[int]:
+    """The batch size of every `encode` the learner's model makes from now on."""
+    model, calls = learner.agent.model, []
+    encode = model.encode
+    model.encode = lambda obs: (calls.append(obs.batch_size), encode(obs))[1]
+    return calls
+
+
+@pytest.mark.parametrize("family", ["pi0", "pi05"])
+def test_cached_pooled_features_give_the_uncached_updates_and_skip_encoding_drawn_transitions(family,
+                                                                                              vla_checkpoints):
+    """Minibatches drawn with repeats from 10 transitions, by key: with the frozen VLM's pooled
+    features cached, the updates equal those that encode every observation, o_{t+C} is encoded
+    once per transition, and a critic-only update whose o_t's are cached encodes nothing."""
+    pool = _vla_batch(np.random.default_rng(4), 10)
+    rng = np.random.default_rng(5)
+    picks = [rng.choice(10, 6) for _ in range(6)]
+    batches = [({k: v[i] for k, v in pool.items()}, 1000 + i) for i in picks]  # keys: any ints
+    cached, plain = _vla_learner(vla_checkpoints[family, True]), _vla_learner(vla_checkpoints[family, True])
+    assert cached.feature_cache is not None and len(cached.feature_cache) == 0
+    calls = _counting_encodes(cached)
+    warmup = 3
+    for step, (batch, keys) in enumerate(batches):
+        actor = step >= warmup
+        got, want = cached.update(batch, actor=actor, keys=keys), plain.update(batch, actor=actor)
+        for k in want:
+            assert got[k] == pytest.approx(want[k], rel=1e-4, abs=1e-5), (step, k)
+    for module in ("critic", "target"):
+        for name, x in getattr(cached, module).state_dict().items():
+            _close(x, getattr(plain, module).state_dict()[name], f"{module}.{name}")
+    for name, x in cached.agent.model.state_dict().items():
+        _close(x, plain.agent.model.state_dict()[name], f"model.{name}")
+    # the encodes: o_t in full for every actor step; otherwise only rows not seen before
+    seen: set[int] = set()
+    want_calls = []
+    for step, (_, keys) in enumerate(batches):
+        new = [k for k in keys.tolist() if k not in seen]
+        if step >= warmup:
+            want_calls.append(len(keys))
+        elif new:
+            want_calls.append(len(new))  # o_t
+        if new:
+            want_calls.append(len(new))  # o_{t+C}
+        seen.update(keys.tolist())
+    assert calls == want_calls and sum(calls) < 2 * 6 * len(batches)
+    cache = cached.feature_cache
+    assert len(cache) == 2 * len(seen) and cache.nbytes == len(cache) * cached.agent.model.config.vlm.width * 4
+    assert cache.hits > 0 and cache.hits + cache.misses > 0
+    with pytest.raises(ValueError, match="one int per row"):
+        cached.update(batches[0][0], actor=False, keys=batches[0][1][:3])
+
+
+def test_the_feature_cache_keeps_its_byte_budget_and_is_off_for_an_unfrozen_vlm(vla_checkpoints):
+    from structrl.learners.awac import FeatureCache
+
+    cache = FeatureCache(max_bytes=3 * 16)  # three [4] float32 vectors
+    cache.put(np.arange(4), 0, torch.arange(16.0).reshape(4, 4))  # the first is evicted at once
+    assert len(cache) == 3 and cache.nbytes == 48
+    assert cache.get(np.array([0]), 0) == [None] and torch.equal(cache.get(np.array([1]), 0)[0], torch.arange(4.0, 8))
+    cache.put(np.array([9]), 1, torch.ones(1, 4))  # 1 was used last: 2 goes
+    assert [x is not None for x in cache.get(np.array([1, 2, 3]), 0)] == [True, False, True]
+    cache.clear()
+    assert len(cache) == 0 and cache.nbytes == 0
+    assert _vla_learner(vla_checkpoints["pi0", False]).feature_cache is None  # its features train
+    no_cache = AWACLearner(t1_agent(vla_checkpoints["pi0", True], ExplorationSpec("structrl", 0.1)),
+                           AWACUpdateConfig(critic_hidden=32, feature_cache_bytes=0))  # fmt: skip
+    assert no_cache.feature_cache is None
+
+
 def test_a_vla_minibatch_without_frames_or_prompt_is_an_error_naming_them(vla_checkpoints):
     learner = _vla_learner(vla_checkpoints["pi0", True])
     batch = _vla_batch(np.random.default_rng(2), 4)

@@ -36,7 +36,7 @@ from services.presets import DEFAULT_METHOD, checkpoint_exploration
 from services.store import MixedSampler, ReplayBuffer
 from services.store.memory import redis_memory
 from services.store.rate_limit import RateLimit, RateLimiter, RateState
-from services.store.replay import PrefetchSampler
+from services.store.replay import Draw, PrefetchSampler
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import Checkpoint, load_task_checkpoint
 from structrl.learners.awac import AWACLearner, AWACUpdateConfig
@@ -143,8 +143,9 @@ class AWACService(ScaffoldedService):
         """Critic updates the rate limiter (the update-to-data ratio) allows now, beyond those already done."""
         return self.rate_state().due
 
-    def _sample(self) -> dict[str, np.ndarray]:
-        """A minibatch; a draw retried after an outage repeats the same rows."""
+    def _sample(self) -> Draw:
+        """A minibatch; a draw retried after an outage repeats the same rows. An insert counter
+        that went down (a buffer cleared and refilled) drops the cached features: its keys restart."""
         start = self.rng.bit_generator.state
 
         def draw():
@@ -154,15 +155,21 @@ class AWACService(ScaffoldedService):
         t0 = time.perf_counter()  # with prefetching: how long the update waited for its rows
         got = self.redis(draw if self.prefetch is None else self.prefetch.draw)
         self.metrics.sample_seconds.observe(time.perf_counter() - t0)
+        cache = self.learner.feature_cache
+        if cache is not None and self._inserts is not None and any(
+            new < old for new, old in zip(got.inserts, self._inserts, strict=True)
+        ):
+            cache.clear()
         self._inserts = got.inserts
-        return got.batch
+        return got
 
     def step(self) -> dict[str, float]:
         """One critic (+ actor after warm-up) update; publishes and checkpoints on schedule."""
         learner = self.learner
         t0 = time.perf_counter()
         actor = learner.critic_updates >= self.cfg.critic_warmup
-        self.last = learner.update(self._sample(), actor=actor)
+        got = self._sample()
+        self.last = learner.update(got.batch, actor=actor, keys=got.keys)
         if actor and learner.actor_updates % self.cfg.publish_every == 0:
             self.publish()
         if learner.critic_updates % self.cfg.checkpoint_every == 0:
@@ -195,6 +202,10 @@ class AWACService(ScaffoldedService):
         m.samples_per_insert.set(state.samples_per_insert)
         m.max_samples_per_insert.set(self.limiter.limit.samples_per_insert)
         m.min_size.set(self.limiter.limit.min_size)
+        if (cache := self.learner.feature_cache) is not None:
+            m.feature_cache_bytes.set(cache.nbytes)
+            m.feature_cache_hits.labels("hit").set(cache.hits)
+            m.feature_cache_hits.labels("miss").set(cache.misses)
         if time.monotonic() - self._memory_read_at >= self.cfg.memory_every_s:
             self._memory_read_at = time.monotonic()
             for name, buf in (("online", self.online), ("demo", self.demo)):

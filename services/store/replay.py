@@ -54,7 +54,7 @@ class ReplayMemoryError(redis.exceptions.OutOfMemoryError):
 class ReplayBuffer:
     """A ring of `capacity` transitions in Redis, sampled uniformly. `client` returns bytes.
 
-    `image_codecs` names the codec per camera for writers (PNG for a camera not named);
+    `image_codecs` names the codec per camera for writers (Zstandard for a camera not named);
     `decode_threads` decodes a draw's images on that many threads.
     """
 
@@ -287,18 +287,34 @@ class ReplayBuffer:
         self._stored_layout = self._mirror = None
 
 
+KEY_BUFFER_SHIFT = 48  # a draw's key: the buffer's index in the sampler above this bit, the insert number below
+
+
 @dataclass(frozen=True)
 class Draw:
-    """A minibatch and the insert counters read with it."""
+    """A minibatch, the insert counters read with it, and a key per row naming its transition."""
 
     batch: dict[str, np.ndarray]
     rows: tuple[int, ...]  # rows per buffer, in the batch's order
     inserts: tuple[int, ...]  # each buffer's insert counter at the draw
+    # int64 [n]: (the buffer's index in the sampler << KEY_BUFFER_SHIFT) + the transition's insert
+    # number (transition k sits in slot k % capacity until transition k + capacity replaces it), so
+    # the same stored transition has the same key in every draw, and no other transition has it
+    # while the buffers are not cleared (a clear restarts the insert numbers): what a learner may
+    # cache a transition's derived values under
+    keys: np.ndarray | None = None
+
+
+def _insert_numbers(slots: np.ndarray, inserts: int, capacity: int) -> np.ndarray:
+    """The insert number of the transition in each of `slots` after `inserts` inserts: the last k
+    below `inserts` with k % capacity == slot."""
+    return slots + capacity * ((inserts - 1 - slots) // capacity)
 
 
 def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generator, *, name: str) -> tuple:
     """`wanted[i]` rows from `buffers[i]` (see the module docstring); the rows wanted from an empty
-    buffer come from the first non-empty one. Returns (batch, rows per buffer, inserts per buffer)."""
+    buffer come from the first non-empty one. Returns (batch, rows per buffer, inserts per buffer,
+    row keys: see `Draw.keys`)."""
     total = sum(wanted)
     if total < 1:
         raise ValueError(f"n must be >= 1, got {total}")
@@ -322,7 +338,9 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     for i, k in enumerate(rows):
         slots.append(np.minimum((u[start : start + k] * sizes[i]).astype(np.int64), sizes[i] - 1))
         start += k
-    return _gather(buffers, used, inserts, slots, layout), tuple(rows), tuple(inserts)
+    keys = np.concatenate([(i << KEY_BUFFER_SHIFT) + _insert_numbers(slots[i], inserts[i], buffers[i].capacity)
+                           for i in used])  # fmt: skip
+    return _gather(buffers, used, inserts, slots, layout), tuple(rows), tuple(inserts), keys
 
 
 def _read_state(buffers: list[ReplayBuffer]) -> tuple[list[int], list[Layout | None], list[int]]:
@@ -418,8 +436,8 @@ class MixedSampler:
     def draw(self, n: int, rng: np.random.Generator) -> Draw:
         """A minibatch of `n` transitions mixed as described above, with the counters read with it."""
         names = f"both replay buffers ({self.online.name!r}, {self.demo.name!r}) are"
-        batch, rows, inserts = _draw([self.online, self.demo], list(self.split(n)), rng, name=names)
-        return Draw(batch, rows, inserts)
+        batch, rows, inserts, keys = _draw([self.online, self.demo], list(self.split(n)), rng, name=names)
+        return Draw(batch, rows, inserts, keys)
 
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A minibatch of `n` transitions mixed as described above."""

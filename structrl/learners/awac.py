@@ -17,11 +17,18 @@ gradients) and the state; o_t's prefix cache is encoded once per minibatch and, 
 (`FlowModel.context_frozen`), serves the actor's last-step replay as well, so gradients reach the
 expert and the projections around it and never the VLM. The optimiser holds the trainable
 parameters only.
+
+With a frozen VLM the pooled features are a function of the stored observation alone, so
+`update(batch, actor=..., keys=...)` keeps them by transition (`keys`: the replay draw's
+`Draw.keys`) in a `FeatureCache` of `feature_cache_bytes`: o_{t+C} is encoded only the first
+time its transition is drawn, and a critic-only update (the warm-up) whose o_t's are all cached
+encodes nothing. The actor's step still encodes o_t, whose whole prefix cache it reads.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,10 +60,57 @@ class AWACUpdateConfig:
     critic_lr: float = 3e-4
     grad_clip: float = 1.0
     critic_hidden: int = 256
+    # a frozen VLA's pooled features kept by transition (0: none); 1 GiB holds 131k observations at
+    # pi0's width (2048 floats), 4M at the tiny presets'
+    feature_cache_bytes: int = 1 << 30
 
     def __post_init__(self) -> None:
         if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.grad_clip > 0 and self.critic_hidden >= 1):
             raise ValueError("need actor_lr, critic_lr >= 0, grad_clip > 0 and critic_hidden >= 1")
+        if self.feature_cache_bytes < 0:
+            raise ValueError(f"feature_cache_bytes must be >= 0, got {self.feature_cache_bytes}")
+
+
+class FeatureCache:
+    """Feature vectors by (transition key, which observation), at most `max_bytes` of them; the
+    least recently used go first. Keys are ints (`Draw.keys`); `which` is 0 for o_t, 1 for o_{t+C}."""
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self.nbytes = 0
+        self.hits = self.misses = 0
+        self._items: OrderedDict[tuple[int, int], torch.Tensor] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def get(self, keys: np.ndarray, which: int) -> list[torch.Tensor | None]:
+        """The cached vector per key, None where there is none (and counts hits and misses)."""
+        out = []
+        for k in keys.tolist():
+            x = self._items.get((k, which))
+            if x is not None:
+                self._items.move_to_end((k, which))
+            out.append(x)
+        hits = sum(x is not None for x in out)
+        self.hits, self.misses = self.hits + hits, self.misses + len(out) - hits
+        return out
+
+    def put(self, keys: np.ndarray, which: int, features: torch.Tensor) -> None:
+        """Keep row i of `features` [n, D] under keys[i] (a copy, detached), evicting as needed."""
+        for k, x in zip(keys.tolist(), features.detach(), strict=True):
+            if (k, which) in self._items:
+                continue
+            x = x.clone()
+            self._items[(k, which)] = x
+            self.nbytes += x.nbytes
+        while self.nbytes > self.max_bytes and self._items:
+            _, old = self._items.popitem(last=False)
+            self.nbytes -= old.nbytes
+
+    def clear(self) -> None:
+        self._items.clear()
+        self.nbytes = 0
 
 
 def t1_agent(checkpoint: str, exploration: ExplorationSpec) -> Agent:
@@ -95,6 +149,8 @@ class AWACLearner:
         self.generator = torch.Generator().manual_seed(seed)
         self.critic_updates = 0
         self.actor_updates = 0
+        cacheable = bool(self.cameras) and model.context_frozen and cfg.feature_cache_bytes > 0
+        self.feature_cache = FeatureCache(cfg.feature_cache_bytes) if cacheable else None
 
     # -- batches ----------------------------------------------------------------------------
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict:
@@ -140,22 +196,47 @@ class AWACLearner:
         return observation("obs_state", next_obs=False), observation("next_obs_state", next_obs=True)
 
     # -- updates ----------------------------------------------------------------------------
-    def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
-        """One critic update and, when `actor`, one actor update on the same minibatch."""
+    def _features(self, obs: Observation, keys: np.ndarray | None, which: int) -> torch.Tensor:
+        """The critic features of `obs` (no gradients): cached rows from the cache, the others
+        encoded (only those rows) and cached."""
+        model, cache = self.agent.model, self.feature_cache
+        if cache is None or keys is None:
+            return model.critic_features(model.encode(obs))
+        got = cache.get(keys, which)
+        missing = [i for i, x in enumerate(got) if x is None]
+        if missing:
+            fresh = model.critic_features(model.encode(obs.rows(torch.as_tensor(missing))))
+            cache.put(keys[missing], which, fresh)
+            for i, x in zip(missing, fresh, strict=True):
+                got[i] = x
+        return torch.stack(got).to(self.device)
+
+    def update(self, batch: dict[str, np.ndarray], *, actor: bool, keys: np.ndarray | None = None) -> dict[str, float]:
+        """One critic update and, when `actor`, one actor update on the same minibatch. `keys`
+        (int [n], a transition's key in every draw: `Draw.keys`) lets a frozen VLA reuse the
+        pooled features of transitions it has drawn before."""
         b = self._tensors(batch)
         cfg = self.cfg.loss
         n = b["state"].shape[0]
         model = self.agent.model
         ctx = None  # o_t's context, when the actor step can reuse it
+        if keys is not None:
+            keys = np.asarray(keys, dtype=np.int64)
+            if keys.shape != (n,):
+                raise ValueError(f"keys must be one int per row ({n}), got shape {list(keys.shape)}")
         with torch.no_grad():
             # the observation features of o_t and o_{t+C} (cached features: the critic never trains
             # the encoder), then the target's embedding of both in one product
             states = torch.cat([b["state"], b["next_state"]])
             if self.cameras:  # a VLA: o_t's prefix cache is kept for the actor, o_{t+C}'s is only pooled
-                obs_ctx = model.encode(b["obs"])
-                next_features = model.critic_features(model.encode(b["next_obs"]))
-                features = torch.cat([model.critic_features(obs_ctx), next_features])
-                ctx = obs_ctx if model.context_frozen else None
+                if actor and model.context_frozen:  # the actor reads o_t's whole prefix cache
+                    ctx = model.encode(b["obs"])
+                    obs_features = model.critic_features(ctx)
+                    if self.feature_cache is not None and keys is not None:
+                        self.feature_cache.put(keys, 0, obs_features)
+                else:
+                    obs_features = self._features(b["obs"], keys, 0)
+                features = torch.cat([obs_features, self._features(b["next_obs"], keys, 1)])
             else:  # in one encoder call
                 features = model.critic_features(model.encode(Observation(state=states)))
             inputs = torch.cat([features, states], dim=-1)
@@ -225,4 +306,4 @@ class AWACLearner:
         self.actor_updates = int(scalars["actor_updates"])
 
 
-__all__ = ["AWACLearner", "AWACUpdateConfig", "t1_agent"]
+__all__ = ["AWACLearner", "AWACUpdateConfig", "FeatureCache", "t1_agent"]

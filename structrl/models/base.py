@@ -70,9 +70,12 @@ class Observation:
             raise ValueError("an observation needs a state, an rgb or an images tensor")
         return x.shape[0]
 
-    def rows(self, index: slice) -> Observation:
-        """The observations of rows `index` of the batch (a prompt for the whole batch stays one)."""
-        prompt = self.prompt if self.prompt is None or isinstance(self.prompt, str) else list(self.prompt)[index]
+    def rows(self, index: slice | torch.Tensor) -> Observation:
+        """The observations of rows `index` (a slice, or a 1-D tensor of row numbers) of the batch
+        (a prompt for the whole batch stays one)."""
+        prompt = self.prompt
+        if prompt is not None and not isinstance(prompt, str):
+            prompt = list(prompt)[index] if isinstance(index, slice) else [prompt[i] for i in index.tolist()]
         return Observation(
             state=None if self.state is None else self.state[index],
             rgb=None if self.rgb is None else self.rgb[index],
