@@ -7,14 +7,15 @@ and one PPO update on the segments.
    (`Agent.observe_in`: its cameras rendered at its size) collects --segments segments of
    --chunks chunks after one warm-up segment; prints env steps per second over them, and the
    median milliseconds of one chunk's `Agent.act` alone (the policy's share of a chunk).
-3. The frames of one segment as the rollout queue stores them: raw bytes, PNG bytes
-   (`encode_frames`, one file per array) and the milliseconds to encode and to decode them.
+3. The frames of one segment as the rollout queue stores them: raw bytes, the bytes of
+   --rollout-images' codec (`encode_frames`, one file per array; zstd, the queue's default) and
+   the milliseconds to encode and to decode them.
 4. `PPOLearner.update` on the collected segments (--epochs, --minibatch; the frozen-VLM default),
    --updates times after one warm-up update; prints the median and each update's seconds.
 
 Usage: OMP_NUM_THREADS=1 python bench/vla_ppo_cost.py [--task PushCube-v1] [--cameras base hand]
        [--image-size 64] [--policy pi0-tiny] [--chunks 8] [--segments 4] [--epochs 1]
-       [--minibatch 16] [--updates 3] [--out /tmp/vla_ppo_cost]
+       [--minibatch 16] [--updates 3] [--rollout-images zstd|png] [--out /tmp/vla_ppo_cost]
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ def main() -> None:
     p.add_argument("--epochs", type=int, default=1)
     p.add_argument("--minibatch", type=int, default=16)
     p.add_argument("--updates", type=int, default=3)
+    p.add_argument("--rollout-images", choices=("zstd", "png"), default="zstd")
     p.add_argument("--out", default="/tmp/vla_ppo_cost")
     args = p.parse_args()
 
@@ -85,7 +87,7 @@ def main() -> None:
         agent.act(collector._obs, generator=torch.Generator().manual_seed(0))  # noqa: SLF001
         acts.append(time.perf_counter() - t0)
 
-    codec = ImageCodec("png")
+    codec = ImageCodec(args.rollout_images)
     seg = segments[0]
     frames = {f"images/{c}": x for c, x in seg.images.items()}
     frames.update({f"final_images/{c}": x for c, x in seg.final_images.items() if len(x)})
@@ -116,7 +118,7 @@ def main() -> None:
                     "env_steps_per_s": round(steps / rollout_s, 1),
                     "act_ms_median": round(1000 * float(np.median(acts)), 1), "chunk_size": agent.model.chunk_size},
         "segment_frames": {"arrays": len(frames), "raw_bytes": int(sum(x.nbytes for x in frames.values())),
-                           "png_bytes": int(sum(len(f) for f in files.values())),
+                           "codec": args.rollout_images, "encoded_bytes": int(sum(len(f) for f in files.values())),
                            "encode_ms": round(encode_ms, 1), "decode_ms": round(decode_ms, 1)},
         "update": {"transitions": args.segments * args.chunks, "epochs": args.epochs, "minibatch": args.minibatch,
                    "median_s": round(float(np.median(updates)), 2), "seconds": [round(x, 2) for x in updates]},
