@@ -15,6 +15,7 @@ A spec is a YAML (or JSON) file:
       ppo.actor_lr: [5.0e-6, 2.0e-5, 1.0e-4]
     arms:                                  # ... and/or explicit arms (own seeds, label, checkpoint)
       - {method: flow_sde, label: flow_sde, seeds: [0, 1, 2]}
+    compare: [[structrl, gaussian]]        # pairs of arm labels the report tests against each other
 
 Keys other than method / label / seeds / checkpoint are `structrl train` flags written with
 dots and underscores (`ppo.actor_lr` is `--ppo.actor-lr`). A run's id is its arm's label (by
@@ -26,6 +27,12 @@ command, which resumes it from its last checkpoint; a run directory records the 
 made it (sweep_command.json), and one that another command made is refused. After each run its config, evaluations,
 history, summary and held-out report are copied to `<data_dir>/<run_id>/` (checkpoints stay in
 `<out_dir>`), so that a finished run can be committed before the next one starts.
+
+The report (`--report-only`, and after the runs) gives every arm's measures and, for each
+`compare` pair, the two arms on the seeds both finished: Welch's t over the seeds' held-out
+success (the methods' difference over training seeds) and McNemar's exact test over every
+paired episode (run s of one arm and run s of the other on the same held-out env seed: whether
+these trained policies differ, not whether another training seed would).
 """
 
 from __future__ import annotations
@@ -46,7 +53,7 @@ import yaml
 from services.process import Stopped
 
 ARM_KEYS = ("method", "label", "seeds", "checkpoint")
-SPEC_KEYS = ("name", "checkpoint", "out_dir", "data_dir", "train", "heldout", "seeds", "grid", "arms")
+SPEC_KEYS = ("name", "checkpoint", "out_dir", "data_dir", "train", "heldout", "seeds", "grid", "arms", "compare")
 RUN_FILES = ("config.json", "evals.jsonl", "history.jsonl", "summary.json")
 
 
@@ -69,6 +76,7 @@ class SweepSpec:
     data_dir: Path
     train: tuple[tuple[str, Any], ...] = ()
     heldout: dict | None = None
+    compare: tuple[tuple[str, str], ...] = ()  # pairs of arm labels tested against each other
     spec_text: str = field(default="", repr=False)
 
     def runs(self) -> list[tuple[Arm, int]]:
@@ -142,6 +150,13 @@ def load_spec(path: str | Path) -> SweepSpec:
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
         raise ValueError(f"{path}: two arms share the label(s) {dup}")
+    compare = raw.get("compare") or []
+    if not isinstance(compare, list) or not all(isinstance(c, list) and len(c) == 2 for c in compare):
+        raise ValueError(f"{path}: compare must be a list of [label, label] pairs")
+    for pair in compare:
+        unknown_labels = [x for x in pair if x not in labels]
+        if unknown_labels:
+            raise ValueError(f"{path}: compare names {unknown_labels}, which no arm is; arms: {labels}")
     return SweepSpec(
         name=name,
         arms=tuple(arms),
@@ -149,6 +164,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         data_dir=Path(raw.get("data_dir") or f"docs/data/{name}"),
         train=tuple(train.items()),
         heldout=heldout,
+        compare=tuple((str(a), str(b)) for a, b in compare),
         spec_text=text,
     )
 
@@ -278,6 +294,36 @@ def paired_against(start: dict, run: dict) -> dict | None:
     return {"start": start["success_at_end"], "only_start": test["only_a"], "only_run": test["only_b"], "p": test["p"]}
 
 
+def compare_arms(data_dir: Path, a: Arm, b: Arm) -> dict | None:
+    """Arm `a` against arm `b` on the seeds both have a held-out evaluation of (see the module
+    docstring): each seed's success, Welch's t over seeds (None with fewer than two seeds each) and
+    McNemar's exact test over the paired episodes. None when no seed pairs up."""
+    from structrl.stats import mcnemar_exact, welch_t
+
+    def held(arm: Arm, seed: int) -> dict | None:
+        path = data_dir / run_id(arm, seed) / "heldout.json"
+        return json.loads(path.read_text()) if path.exists() else None
+
+    pairs = [(s, ha, hb) for s in sorted(set(a.seeds) & set(b.seeds))
+             if (ha := held(a, s)) is not None and (hb := held(b, s)) is not None]  # fmt: skip
+    if not pairs:
+        return None
+    xa, xb = [], []
+    for s, ha, hb in pairs:
+        ea = {e["seed"]: e["success_at_end"] for e in ha["episodes"]}
+        eb = {e["seed"]: e["success_at_end"] for e in hb["episodes"]}
+        if set(ea) != set(eb):
+            raise ValueError(f"seed {s}: {a.label} and {b.label} were evaluated on different episodes")
+        xa += [ea[k] for k in sorted(ea)]
+        xb += [eb[k] for k in sorted(ea)]
+    va, vb = [h["success_at_end"] for _, h, _ in pairs], [h["success_at_end"] for _, _, h in pairs]
+    test = mcnemar_exact(xa, xb)
+    return {"a": a.label, "b": b.label, "seeds": [s for s, _, _ in pairs], "a_values": va, "b_values": vb,
+            "difference": float(sum(va) / len(va) - sum(vb) / len(vb)),
+            "welch": welch_t(va, vb) if len(pairs) >= 2 else None,
+            "episodes": {"pairs": len(xa), **test}}  # fmt: skip
+
+
 def arm_report(data_dir: Path, arm: Arm, *, thresholds: tuple[float, ...] = (0.5, 0.8)) -> dict | None:
     """An arm's measures over its finished seeds: training-time curve ends, held-out success with
     its bootstrap interval over seeds, env steps to each threshold (mean and interval over the
@@ -335,5 +381,14 @@ def report(spec: SweepSpec) -> dict:
             cols.append(f"{s['reached']}/{s['runs']} {s['mean'] / 1000:.0f}k" if s["mean"] is not None else
                         f"{s['reached']}/{s['runs']}")  # fmt: skip
         print(f"{r['label']:44s} {r['seeds']:5d}  {fin:19.3f}  {held:35s} {cols[0]:15s} {cols[1]}")
-    (spec.data_dir / "report.json").write_text(json.dumps({"name": spec.name, "arms": arms}, indent=1))
-    return {"name": spec.name, "arms": arms}
+    by_label = {a.label: a for a in spec.arms}
+    comparisons = [c for x, y in spec.compare if (c := compare_arms(spec.data_dir, by_label[x], by_label[y]))]
+    for c in comparisons:
+        w = c["welch"]
+        welch = f"Welch p {w['p']:.3f}" if w else "Welch: one seed"
+        ep = c["episodes"]
+        print(f"{c['a']} vs {c['b']} on seeds {c['seeds']}: held-out {c['difference']:+.3f}; {welch}; "
+              f"episodes only {c['a']} / only {c['b']} {ep['only_a']} / {ep['only_b']}, McNemar p {ep['p']:.3g}")
+    out = {"name": spec.name, "arms": arms, "comparisons": comparisons}
+    (spec.data_dir / "report.json").write_text(json.dumps(out, indent=1))
+    return out

@@ -55,6 +55,9 @@ def test_train_flags_are_spelled_as_tyro_reads_them():
         ({"checkpoint": "c", "arms": [{"sigma": 0.1}]}, r"arms\[0\] needs a method"),
         ({"checkpoint": "c", "train": {"seed": 3}, "grid": {"method": ["gaussian"]}}, "train must map"),
         ({"checkpoint": "c", "heldout": {"episodes": 5, "n": 1}, "grid": {"method": ["gaussian"]}}, "heldout"),
+        ({"checkpoint": "c", "grid": {"method": ["gaussian"]}, "compare": [["gaussian"]]}, r"\[label, label\] pairs"),
+        ({"checkpoint": "c", "grid": {"method": ["gaussian"]}, "compare": [["gaussian", "sde"]]},
+         r"compare names \['sde'\], which no arm is"),
     ],
 )
 def test_a_malformed_spec_is_refused_naming_what_is_wrong(tmp_path, spec, match):
@@ -148,3 +151,34 @@ def test_a_run_is_paired_with_its_start_on_the_same_seeds():
     # seed 1 solved by the start only; seeds 2-4 by the run only: p = 2 * P[Bin(4, 1/2) <= 1] = 10 / 16
     assert paired_against(start, run) == {"start": 2 / 6, "only_start": 1, "only_run": 3, "p": 10 / 16}
     assert paired_against(start, report([True] * 6, seed=0)) is None  # other seeds: nothing to pair
+
+
+def test_two_arms_are_compared_over_seeds_and_over_paired_episodes(tmp_path):
+    """Welch's t over the seeds' held-out success, McNemar's exact test over the episodes paired by
+    run seed and env seed; a seed only one arm finished is left out."""
+    from services.sweep import report
+    from structrl.stats import mcnemar_exact, welch_t
+
+    spec = load_spec(_write(tmp_path, {
+        "name": "cmp", "checkpoint": "ck", "data_dir": str(tmp_path / "data"), "heldout": {"episodes": 4, "seed": 9},
+        "arms": [{"method": "structrl", "label": "s", "seeds": [0, 1, 2]},
+                 {"method": "gaussian", "label": "g", "seeds": [0, 1]}],
+        "compare": [["s", "g"]],
+    }))  # fmt: skip
+    wins = {("s", 0): [1, 1, 1, 0], ("s", 1): [1, 1, 0, 0], ("s", 2): [1, 1, 1, 1],
+            ("g", 0): [0, 1, 0, 0], ("g", 1): [1, 0, 0, 0]}  # fmt: skip
+    for (label, seed), w in wins.items():
+        d = spec.data_dir / f"{label}-s{seed}"
+        d.mkdir(parents=True)
+        episodes = [{"seed": 9 + i, "success_at_end": bool(x)} for i, x in enumerate(w)]
+        (d / "heldout.json").write_text(json.dumps({"success_at_end": sum(w) / 4, "episodes": episodes}))
+    [c] = report(spec)["comparisons"]
+    assert (c["a"], c["b"], c["seeds"]) == ("s", "g", [0, 1])  # s-s2 has no partner
+    assert c["a_values"] == [0.75, 0.5] and c["b_values"] == [0.25, 0.25] and c["difference"] == 0.375
+    assert c["welch"] == welch_t([0.75, 0.5], [0.25, 0.25])
+    # seed 0: s alone on episodes 0 and 2; seed 1: s alone on episode 1; g alone on none
+    a = [1, 1, 1, 0, 1, 1, 0, 0]
+    b = [0, 1, 0, 0, 1, 0, 0, 0]
+    assert c["episodes"] == {"pairs": 8, **mcnemar_exact(a, b)} and c["episodes"]["only_a"] == 3
+    assert c["episodes"]["p"] == 0.25  # 2 * P[Bin(3, 1/2) <= 0]
+    assert json.loads((spec.data_dir / "report.json").read_text())["comparisons"] == [c]
