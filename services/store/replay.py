@@ -54,7 +54,8 @@ class ReplayMemoryError(redis.exceptions.OutOfMemoryError):
 class ReplayBuffer:
     """A ring of `capacity` transitions in Redis, sampled uniformly. `client` returns bytes.
 
-    `image_codecs` names the codec per camera for writers (Zstandard for a camera not named);
+    `image_codecs` names the codec per camera for writers; a camera not named is written with the
+    codec the buffer already stores it in, or Zstandard in a new buffer;
     `decode_threads` decodes a draw's images on that many threads.
     """
 
@@ -122,7 +123,14 @@ class ReplayBuffer:
         # one layout (record packing, image coder) per distinct schema this object writes
         cache_key = tuple(sorted(schema.items()))
         if cache_key not in self._writers:
-            codecs = {k: self.image_codecs.get(image_camera(k), ImageCodec()) for k in schema if image_camera(k)}
+            # a camera this writer names no codec for is written as the buffer already stores it
+            # (a buffer made with PNG stays PNG), else with the default codec
+            cameras = [k for k in schema if image_camera(k)]
+            stored = self._stored_layout
+            if cameras and stored is None and not all(image_camera(k) in self.image_codecs for k in cameras):
+                stored = self._observe(self._client.get(self._keys[1]))
+            kept = stored.codecs if stored is not None else {}
+            codecs = {k: self.image_codecs.get(image_camera(k)) or kept.get(k) or ImageCodec() for k in cameras}
             self._writers[cache_key] = Layout(schema, codecs, self.capacity, threads=self.decode_threads)
         return self._writers[cache_key]
 

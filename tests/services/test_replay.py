@@ -479,6 +479,26 @@ def test_image_transitions_round_trip_with_their_records_through_mixed_draws(red
         reader_online.rows([0])
 
 
+def test_a_writer_naming_no_codec_keeps_the_codec_a_buffer_was_made_with(redis_client):
+    """A buffer made with PNG frames (before Zstandard was the default, say) takes a writer that
+    names no codec, which then writes PNG; a new buffer's unnamed camera gets the default."""
+    rng = np.random.default_rng(11)
+    codecs = {"base": ImageCodec("png"), "wrist": ImageCodec("jpeg", 90)}
+    made = ReplayBuffer(redis_client, "c-online", capacity=8, image_codecs=codecs)
+    made.add(_image_rows([0, 1], 32, rng))
+    later = ReplayBuffer(redis_client, "c-online", capacity=8)  # e.g. a server restarted on the buffer
+    later.add(_image_rows([2], 32, rng))
+    value = redis_client.get("structrl:replay:c-online:slot:2")
+    # each camera as the buffer stores it
+    assert b"\x89PNG" in value and b"\xff\xd8\xff" in value and b"\x28\xb5\x2f\xfd" not in value
+    batch = later.rows([0, 1, 2])
+    assert batch["id"].tolist() == [0, 1, 2]
+    fresh = ReplayBuffer(redis_client, "c-new", capacity=8)
+    fresh.add(_image_rows([0], 32, rng))
+    value = redis_client.get("structrl:replay:c-new:slot:0")
+    assert b"\x28\xb5\x2f\xfd" in value and b"\x89PNG" not in value
+
+
 def _same_draw(got, want) -> None:
     assert (got.rows, got.inserts) == (want.rows, want.inserts)
     assert got.batch.keys() == want.batch.keys()
