@@ -294,6 +294,12 @@ def paired_against(start: dict, run: dict) -> dict | None:
     return {"start": start["success_at_end"], "only_start": test["only_a"], "only_run": test["only_b"], "p": test["p"]}
 
 
+def _finite(test: dict) -> dict:
+    """A test's figures with NaN (Welch's df when neither sample varies) as None: report.json is
+    strict JSON."""
+    return {k: None if isinstance(v, float) and v != v else v for k, v in test.items()}
+
+
 def compare_arms(data_dir: Path, a: Arm, b: Arm) -> dict | None:
     """Arm `a` against arm `b` on the seeds both have a held-out evaluation of (see the module
     docstring): each seed's success, Welch's t over seeds (None with fewer than two seeds each) and
@@ -320,7 +326,7 @@ def compare_arms(data_dir: Path, a: Arm, b: Arm) -> dict | None:
     test = mcnemar_exact(xa, xb)
     return {"a": a.label, "b": b.label, "seeds": [s for s, _, _ in pairs], "a_values": va, "b_values": vb,
             "difference": float(sum(va) / len(va) - sum(vb) / len(vb)),
-            "welch": welch_t(va, vb) if len(pairs) >= 2 else None,
+            "welch": _finite(welch_t(va, vb)) if len(pairs) >= 2 else None,
             "episodes": {"pairs": len(xa), **test}}  # fmt: skip
 
 

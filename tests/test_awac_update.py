@@ -178,30 +178,34 @@ def test_a_vla_update_equals_the_reference_and_trains_the_expert_and_not_a_froze
 
 
 def _counting_encodes(learner: AWACLearner) -> list[int]:
-    """The batch size of every `encode` the learner's model makes from now on."""
+    """The batch size of every prefix encode (`encode_prefix`, which `encode` calls) the learner's
+    model makes from now on."""
     model, calls = learner.agent.model, []
-    encode = model.encode
-    model.encode = lambda obs: (calls.append(obs.batch_size), encode(obs))[1]
+    encode_prefix = model.encode_prefix
+    model.encode_prefix = lambda obs: (calls.append(obs.batch_size), encode_prefix(obs))[1]
     return calls
 
 
 @pytest.mark.parametrize("family", ["pi0", "pi05"])
 def test_cached_pooled_features_give_the_uncached_updates_and_skip_encoding_drawn_transitions(family,
                                                                                               vla_checkpoints):
-    """Minibatches drawn with repeats from 10 transitions, by key: with the frozen VLM's pooled
-    features cached, the updates equal those that encode every observation, o_{t+C} is encoded
-    once per transition, and a critic-only update whose o_t's are cached encodes nothing."""
+    """Minibatches drawn with repeats from 10 transitions: with the frozen VLM's pooled features
+    cached by transition, the updates equal those that encode every observation, o_{t+C} is
+    encoded once per transition, and a critic-only update whose o_t's are cached encodes nothing."""
     pool = _vla_batch(np.random.default_rng(4), 10)
     rng = np.random.default_rng(5)
     picks = [rng.choice(10, 6) for _ in range(6)]
-    batches = [({k: v[i] for k, v in pool.items()}, 1000 + i) for i in picks]  # keys: any ints
-    cached, plain = _vla_learner(vla_checkpoints[family, True]), _vla_learner(vla_checkpoints[family, True])
-    assert cached.feature_cache is not None and len(cached.feature_cache) == 0
+    batches = [{k: v[i] for k, v in pool.items()} for i in picks]
+    cached = _vla_learner(vla_checkpoints[family, True])
+    torch.manual_seed(3)
+    plain = AWACLearner(t1_agent(vla_checkpoints[family, True], ExplorationSpec("structrl", 0.1)),
+                        AWACUpdateConfig(critic_hidden=32, feature_cache_bytes=0), seed=5)  # fmt: skip
+    assert cached.feature_cache is not None and len(cached.feature_cache) == 0 and plain.feature_cache is None
     calls = _counting_encodes(cached)
     warmup = 3
-    for step, (batch, keys) in enumerate(batches):
+    for step, batch in enumerate(batches):
         actor = step >= warmup
-        got, want = cached.update(batch, actor=actor, keys=keys), plain.update(batch, actor=actor)
+        got, want = cached.update(batch, actor=actor), plain.update(batch, actor=actor)
         for k in want:
             assert got[k] == pytest.approx(want[k], rel=1e-4, abs=1e-5), (step, k)
     for module in ("critic", "target"):
@@ -209,41 +213,49 @@ def test_cached_pooled_features_give_the_uncached_updates_and_skip_encoding_draw
             _close(x, getattr(plain, module).state_dict()[name], f"{module}.{name}")
     for name, x in cached.agent.model.state_dict().items():
         _close(x, plain.agent.model.state_dict()[name], f"model.{name}")
-    # the encodes: o_t in full for every actor step; otherwise only rows not seen before
-    seen: set[int] = set()
-    want_calls = []
-    for step, (_, keys) in enumerate(batches):
-        new = [k for k in keys.tolist() if k not in seen]
-        if step >= warmup:
-            want_calls.append(len(keys))
-        elif new:
-            want_calls.append(len(new))  # o_t
-        if new:
-            want_calls.append(len(new))  # o_{t+C}
-        seen.update(keys.tolist())
+    # the encodes: o_t in full at every actor step; otherwise only the rows not cached before the
+    # step (a row twice in one minibatch is missed, and encoded, twice)
+    seen: tuple[set, set] = (set(), set())  # cached o_t's, cached o_{t+C}'s
+    want_calls, lookups, misses = [], 0, 0
+    for step, i in enumerate(picks):
+        rows = i.tolist()
+        for which in (0, 1):
+            if which == 0 and step >= warmup:
+                want_calls.append(len(rows))
+            else:
+                fresh = [k for k in rows if k not in seen[which]]
+                lookups, misses = lookups + len(rows), misses + len(fresh)
+                if fresh:
+                    want_calls.append(len(fresh))
+            seen[which].update(rows)
     assert calls == want_calls and sum(calls) < 2 * 6 * len(batches)
-    cache = cached.feature_cache
-    assert len(cache) == 2 * len(seen) and cache.nbytes == len(cache) * cached.agent.model.config.vlm.width * 4
-    assert cache.hits > 0 and cache.hits + cache.misses > 0
-    with pytest.raises(ValueError, match="one int per row"):
-        cached.update(batches[0][0], actor=False, keys=batches[0][1][:3])
+    cache, width = cached.feature_cache, cached.agent.model.config.vlm.width
+    assert len(cache) == len(seen[0]) + len(seen[1]) and cache.nbytes == cache.rows.shape[0] * width * 4
+    assert (cache.hits, cache.misses) == (lookups - misses, misses) and cache.hits > 0
 
 
-def test_the_feature_cache_keeps_its_byte_budget_and_is_off_for_an_unfrozen_vlm(vla_checkpoints):
-    from structrl.learners.awac import FeatureCache
+def test_transition_keys_follow_the_content_and_the_feature_cache_keeps_its_budget(vla_checkpoints):
+    from structrl.learners.awac import FeatureCache, transition_keys
 
-    cache = FeatureCache(max_bytes=3 * 16)  # three [4] float32 vectors
-    cache.put(np.arange(4), 0, torch.arange(16.0).reshape(4, 4))  # the first is evicted at once
+    pool = _vla_batch(np.random.default_rng(6), 6)
+    keys = transition_keys(pool, CAMERAS)
+    assert len(set(keys)) == 6 and all(0 <= k < 2**64 for k in keys)
+    again = transition_keys({k: v[[3, 0]] for k, v in pool.items()}, CAMERAS)
+    assert again == [keys[3], keys[0]]  # a row's key is its content's, wherever it sits
+    for field in ("latent", "next_obs_images/hand", "prompt"):
+        changed = {k: v.copy() for k, v in pool.items()}
+        changed[field][2] = changed[field][2][::-1] if field == "prompt" else changed[field][2] + 1
+        assert transition_keys(changed, CAMERAS)[2] != keys[2], field
+    cache = FeatureCache(max_bytes=3 * 16, width=4)  # three [4] float32 rows
+    cache.put([0, 1, 2, 3], 0, torch.arange(16.0).reshape(4, 4))  # 0 gives its row to 3
     assert len(cache) == 3 and cache.nbytes == 48
-    assert cache.get(np.array([0]), 0) == [None] and torch.equal(cache.get(np.array([1]), 0)[0], torch.arange(4.0, 8))
-    cache.put(np.array([9]), 1, torch.ones(1, 4))  # 1 was used last: 2 goes
-    assert [x is not None for x in cache.get(np.array([1, 2, 3]), 0)] == [True, False, True]
+    assert cache.get([0], 0) == [None] and torch.equal(cache.get([1], 0)[0], torch.arange(4.0, 8))
+    cache.put([9], 1, torch.ones(1, 4))  # 1 was used last: 2 goes
+    assert [x is not None for x in cache.get([1, 2, 3], 0)] == [True, False, True]
+    assert torch.equal(cache.get([9], 1)[0], torch.ones(4)) and cache.get([9], 0) == [None]
     cache.clear()
     assert len(cache) == 0 and cache.nbytes == 0
     assert _vla_learner(vla_checkpoints["pi0", False]).feature_cache is None  # its features train
-    no_cache = AWACLearner(t1_agent(vla_checkpoints["pi0", True], ExplorationSpec("structrl", 0.1)),
-                           AWACUpdateConfig(critic_hidden=32, feature_cache_bytes=0))  # fmt: skip
-    assert no_cache.feature_cache is None
 
 
 def test_a_vla_minibatch_without_frames_or_prompt_is_an_error_naming_them(vla_checkpoints):

@@ -36,7 +36,7 @@ from services.presets import DEFAULT_METHOD, checkpoint_exploration
 from services.store import MixedSampler, ReplayBuffer
 from services.store.memory import redis_memory
 from services.store.rate_limit import RateLimit, RateLimiter, RateState
-from services.store.replay import Draw, PrefetchSampler
+from services.store.replay import PrefetchSampler
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import Checkpoint, load_task_checkpoint
 from structrl.learners.awac import AWACLearner, AWACUpdateConfig
@@ -143,9 +143,8 @@ class AWACService(ScaffoldedService):
         """Critic updates the rate limiter (the update-to-data ratio) allows now, beyond those already done."""
         return self.rate_state().due
 
-    def _sample(self) -> Draw:
-        """A minibatch; a draw retried after an outage repeats the same rows. An insert counter
-        that went down (a buffer cleared and refilled) drops the cached features: its keys restart."""
+    def _sample(self) -> dict[str, np.ndarray]:
+        """A minibatch; a draw retried after an outage repeats the same rows."""
         start = self.rng.bit_generator.state
 
         def draw():
@@ -155,21 +154,15 @@ class AWACService(ScaffoldedService):
         t0 = time.perf_counter()  # with prefetching: how long the update waited for its rows
         got = self.redis(draw if self.prefetch is None else self.prefetch.draw)
         self.metrics.sample_seconds.observe(time.perf_counter() - t0)
-        cache = self.learner.feature_cache
-        if cache is not None and self._inserts is not None and any(
-            new < old for new, old in zip(got.inserts, self._inserts, strict=True)
-        ):
-            cache.clear()
         self._inserts = got.inserts
-        return got
+        return got.batch
 
     def step(self) -> dict[str, float]:
         """One critic (+ actor after warm-up) update; publishes and checkpoints on schedule."""
         learner = self.learner
         t0 = time.perf_counter()
         actor = learner.critic_updates >= self.cfg.critic_warmup
-        got = self._sample()
-        self.last = learner.update(got.batch, actor=actor, keys=got.keys)
+        self.last = learner.update(self._sample(), actor=actor)
         if actor and learner.actor_updates % self.cfg.publish_every == 0:
             self.publish()
         if learner.critic_updates % self.cfg.checkpoint_every == 0:

@@ -37,6 +37,7 @@ from structrl.vla_fields import CAMERA_NAME
 IMAGE_FIELD = re.compile(f"(?:{re.escape(OBS_IMAGES)}|{re.escape(NEXT_OBS_IMAGES)})(?P<camera>{CAMERA_NAME.pattern})")
 _SIGNATURES = {"zstd": b"\x28\xb5\x2f\xfd", "png": b"\x89PNG\r\n\x1a\n", "jpeg": b"\xff\xd8\xff"}
 PNG_LEVEL = 1
+MAX_FRAMES_BYTES = 1 << 30  # one frames array of a rollout segment: 1 GiB is ~7,000 frames at 224 px
 ZSTD_LEVEL = 3  # levels 1-9 decode at the same speed; 3 encodes fast and within 3 % of 9's bytes
 _zstd = threading.local()  # a Zstandard (de)compressor is not thread safe: one per thread
 
@@ -147,9 +148,13 @@ def encode_frames(codec: ImageCodec, frames: np.ndarray) -> bytes:
 
 
 def decode_frames(codec: ImageCodec, data: bytes | memoryview, shape: tuple[int, ...], name: str) -> np.ndarray:
-    """The frames [K, H, W, 3] of `encode_frames`; SerializationError naming `name` on a mismatch."""
+    """The frames [K, H, W, 3] of `encode_frames`; SerializationError naming `name` on a mismatch.
+    The shape comes with the message, so frames past `MAX_FRAMES_BYTES` are refused before any
+    decoding (a small file must not make the reader allocate what its message claims)."""
     if len(shape) != 4 or shape[-1] != 3 or min(shape) < 1:
         raise SerializationError(f"field {name!r}: frames of shape {list(shape)} are not [K>=1, H, W, 3]")
+    if int(np.prod(shape, dtype=np.int64)) > MAX_FRAMES_BYTES:
+        raise SerializationError(f"field {name!r}: frames of shape {list(shape)} are over {MAX_FRAMES_BYTES} bytes")
     k, h, w, _ = shape
     frames = codec.decode(data, (k * h, w, 3), name).reshape(shape)
     return frames if frames.flags.writeable else frames.copy()

@@ -265,7 +265,7 @@ class ReplayBuffer:
             raise ValueError(f"replay buffer {self.name!r}: no rows to read (empty, or no slots asked)")
         if slots.min() < 0 or slots.max() >= sizes[0]:
             raise ValueError(f"replay buffer {self.name!r}: slots must lie in [0, {sizes[0]}), got {slots.tolist()}")
-        return _gather([self], [0], inserts, [slots], layouts[0])
+        return _gather([self], [0], inserts, [slots], layouts)
 
     def memory(self) -> ReplayMemory:
         """Transitions and bytes held now (two round trips; for gauges, not for every step)."""
@@ -295,34 +295,18 @@ class ReplayBuffer:
         self._stored_layout = self._mirror = None
 
 
-KEY_BUFFER_SHIFT = 48  # a draw's key: the buffer's index in the sampler above this bit, the insert number below
-
-
 @dataclass(frozen=True)
 class Draw:
-    """A minibatch, the insert counters read with it, and a key per row naming its transition."""
+    """A minibatch and the insert counters read with it."""
 
     batch: dict[str, np.ndarray]
     rows: tuple[int, ...]  # rows per buffer, in the batch's order
     inserts: tuple[int, ...]  # each buffer's insert counter at the draw
-    # int64 [n]: (the buffer's index in the sampler << KEY_BUFFER_SHIFT) + the transition's insert
-    # number (transition k sits in slot k % capacity until transition k + capacity replaces it), so
-    # the same stored transition has the same key in every draw, and no other transition has it
-    # while the buffers are not cleared (a clear restarts the insert numbers): what a learner may
-    # cache a transition's derived values under
-    keys: np.ndarray | None = None
-
-
-def _insert_numbers(slots: np.ndarray, inserts: int, capacity: int) -> np.ndarray:
-    """The insert number of the transition in each of `slots` after `inserts` inserts: the last k
-    below `inserts` with k % capacity == slot."""
-    return slots + capacity * ((inserts - 1 - slots) // capacity)
 
 
 def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generator, *, name: str) -> tuple:
     """`wanted[i]` rows from `buffers[i]` (see the module docstring); the rows wanted from an empty
-    buffer come from the first non-empty one. Returns (batch, rows per buffer, inserts per buffer,
-    row keys: see `Draw.keys`)."""
+    buffer come from the first non-empty one. Returns (batch, rows per buffer, inserts per buffer)."""
     total = sum(wanted)
     if total < 1:
         raise ValueError(f"n must be >= 1, got {total}")
@@ -337,7 +321,8 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     used = [i for i, k in enumerate(rows) if k]
     layout = layouts[used[0]]
     for i in used[1:]:
-        if (layouts[i].fields, layouts[i].codecs) != (layout.fields, layout.codecs):  # capacities may differ
+        # capacities and image codecs may differ (each buffer's frames are decoded with its own)
+        if layouts[i].fields != layout.fields or set(layouts[i].codecs) != set(layout.codecs):
             pair = f"{buffers[used[0]].name!r} vs {buffers[i].name!r}"
             raise ValueError(f"online and demo buffers hold different fields ({pair}): "
                              f"{describe_mismatch(layouts[i].fields, layout.fields)}")  # fmt: skip
@@ -346,9 +331,7 @@ def _draw(buffers: list[ReplayBuffer], wanted: list[int], rng: np.random.Generat
     for i, k in enumerate(rows):
         slots.append(np.minimum((u[start : start + k] * sizes[i]).astype(np.int64), sizes[i] - 1))
         start += k
-    keys = np.concatenate([(i << KEY_BUFFER_SHIFT) + _insert_numbers(slots[i], inserts[i], buffers[i].capacity)
-                           for i in used])  # fmt: skip
-    return _gather(buffers, used, inserts, slots, layout), tuple(rows), tuple(inserts), keys
+    return _gather(buffers, used, inserts, slots, layouts), tuple(rows), tuple(inserts)
 
 
 def _read_state(buffers: list[ReplayBuffer]) -> tuple[list[int], list[Layout | None], list[int]]:
@@ -360,11 +343,12 @@ def _read_state(buffers: list[ReplayBuffer]) -> tuple[list[int], list[Layout | N
     return inserts, layouts, sizes
 
 
-def _gather(buffers: list[ReplayBuffer], used: list[int], inserts: list[int], slots: list, layout: Layout) -> dict:
+def _gather(buffers: list[ReplayBuffer], used: list[int], inserts: list[int], slots: list, layouts: list) -> dict:
     """The rows at `slots[i]` of each used buffer i, in that order, as one batch."""
+    layout = layouts[used[0]]
     if layout.images is None:
         return layout.record.columns(np.concatenate(_mirror_rows(buffers, used, inserts, slots)))
-    return _value_rows(buffers, used, slots, layout)
+    return _value_rows(buffers, used, slots, layouts)
 
 
 def _mirror_rows(buffers: list[ReplayBuffer], used: list[int], inserts: list[int], slots: list[np.ndarray]) -> list:
@@ -394,24 +378,29 @@ def _mirror_rows(buffers: list[ReplayBuffer], used: list[int], inserts: list[int
     return [buffers[i]._mirror.rows[slots[i]] for i in used]  # noqa: SLF001
 
 
-def _value_rows(buffers: list[ReplayBuffer], used: list[int], slots: list[np.ndarray], layout: Layout) -> dict:
+def _value_rows(buffers: list[ReplayBuffer], used: list[int], slots: list[np.ndarray], layouts: list) -> dict:
     """The transitions at `slots` of buffers with images: one MGET of the distinct slots' values,
-    each decoded once however often it was drawn."""
-    keys, inverse, offset = [], [], 0
+    each decoded once however often it was drawn, with its buffer's codecs."""
+    keys, inverse, spans, offset = [], [], [], 0
     for i in used:
         distinct, where = np.unique(slots[i], return_inverse=True)
         keys += [f"{buffers[i]._prefix}:slot:{s}" for s in distinct.tolist()]  # noqa: SLF001
         inverse.append(where + offset)
+        spans.append((layouts[i], offset, offset + len(distinct)))
         offset += len(distinct)
     values = buffers[0]._client.mget(keys)  # noqa: SLF001
-    r = layout.record.record_bytes
+    r = layouts[used[0]].record.record_bytes
     for k, v in zip(keys, values, strict=True):
         if v is None or len(v) < r:
             raise RuntimeError(f"replay: {k} is missing")
-    records = layout.record.unpack(b"".join(v[:r] for v in values), len(values))
-    records.update(layout.images.decode_values([memoryview(v)[r:] for v in values]))
+    parts = []
+    for layout, start, end in spans:
+        part = values[start:end]
+        records = layout.record.unpack(b"".join(v[:r] for v in part), len(part))
+        records.update(layout.images.decode_values([memoryview(v)[r:] for v in part]))
+        parts.append(records)
     where = np.concatenate(inverse)
-    return {k: v[where] for k, v in records.items()}
+    return {k: np.concatenate([p[k] for p in parts])[where] for k in parts[0]}
 
 
 class MixedSampler:
@@ -444,8 +433,8 @@ class MixedSampler:
     def draw(self, n: int, rng: np.random.Generator) -> Draw:
         """A minibatch of `n` transitions mixed as described above, with the counters read with it."""
         names = f"both replay buffers ({self.online.name!r}, {self.demo.name!r}) are"
-        batch, rows, inserts, keys = _draw([self.online, self.demo], list(self.split(n)), rng, name=names)
-        return Draw(batch, rows, inserts, keys)
+        batch, rows, inserts = _draw([self.online, self.demo], list(self.split(n)), rng, name=names)
+        return Draw(batch, rows, inserts)
 
     def sample(self, n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         """A minibatch of `n` transitions mixed as described above."""

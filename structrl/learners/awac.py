@@ -18,11 +18,13 @@ gradients) and the state; o_t's prefix cache is encoded once per minibatch and, 
 expert and the projections around it and never the VLM. The optimiser holds the trainable
 parameters only.
 
-With a frozen VLM the pooled features are a function of the stored observation alone, so
-`update(batch, actor=..., keys=...)` keeps them by transition (`keys`: the replay draw's
-`Draw.keys`) in a `FeatureCache` of `feature_cache_bytes`: o_{t+C} is encoded only the first
-time its transition is drawn, and a critic-only update (the warm-up) whose o_t's are all cached
-encodes nothing. The actor's step still encodes o_t, whose whole prefix cache it reads.
+With a frozen VLM the pooled features are a function of the stored observation alone, so the
+learner keeps them in a `FeatureCache` of `feature_cache_bytes`, keyed by the transition's
+content (`transition_keys`: a digest of its state, action, latent, rewards, prompt and a sample of
+its frames, so a key never depends on where or when the replay stored the row): o_{t+C} is
+encoded only the first time its transition is drawn, and a critic-only update (the warm-up)
+whose o_t's are all cached encodes nothing. The actor's step still encodes o_t, whose whole
+prefix cache it reads.
 """
 
 from __future__ import annotations
@@ -71,46 +73,86 @@ class AWACUpdateConfig:
             raise ValueError(f"feature_cache_bytes must be >= 0, got {self.feature_cache_bytes}")
 
 
-class FeatureCache:
-    """Feature vectors by (transition key, which observation), at most `max_bytes` of them; the
-    least recently used go first. Keys are ints (`Draw.keys`); `which` is 0 for o_t, 1 for o_{t+C}."""
+FEATURE_KEY_FIELDS = ("obs_state", "next_obs_state", "action", "latent", "rewards", "steps", "done", PROMPT,
+                      PROMPT_LEN)  # fmt: skip
 
-    def __init__(self, max_bytes: int) -> None:
-        self.max_bytes = max_bytes
-        self.nbytes = 0
+
+def transition_keys(batch: dict[str, np.ndarray], cameras: tuple[str, ...]) -> list[int]:
+    """One 64-bit key per row of a replay minibatch, a digest of what identifies the transition: its
+    record fields (the state, the executed chunk, the stored latent x1, the rewards, the prompt)
+    and every 8th pixel row and column of each camera's frames of both observations. Equal rows
+    give equal keys wherever they were stored; two different transitions share one with
+    probability about 2^-64."""
+    import hashlib
+
+    names = [f for f in FEATURE_KEY_FIELDS if f in batch]
+    names += [image_field(c, next_obs=nxt) for c in cameras for nxt in (False, True)]
+    n = len(batch[names[0]])
+    parts = []
+    for f in names:
+        x = np.asarray(batch[f])
+        if f.startswith(("obs_images/", "next_obs_images/")):
+            x = x[:, ::8, ::8]
+        parts.append(np.ascontiguousarray(x).reshape(n, -1).view(np.uint8))
+    rows = np.concatenate(parts, axis=1)
+    return [int.from_bytes(hashlib.blake2b(r.tobytes(), digest_size=8).digest(), "little") for r in rows]
+
+
+class FeatureCache:
+    """Feature vectors [width] float32 by (key, which observation), in one host-memory array of at
+    most `max_bytes` that grows by doubling; the least recently used entry gives its row up first.
+    `which` is 0 for o_t, 1 for o_{t+C}. `nbytes` is the array's size (the memory it holds)."""
+
+    def __init__(self, max_bytes: int, width: int) -> None:
+        self.width = width
+        self.max_rows = max(1, max_bytes // (4 * width))
+        self.rows = torch.empty(0, width)
         self.hits = self.misses = 0
-        self._items: OrderedDict[tuple[int, int], torch.Tensor] = OrderedDict()
+        self._where: OrderedDict[tuple[int, int], int] = OrderedDict()  # key -> row of self.rows
 
     def __len__(self) -> int:
-        return len(self._items)
+        return len(self._where)
 
-    def get(self, keys: np.ndarray, which: int) -> list[torch.Tensor | None]:
-        """The cached vector per key, None where there is none (and counts hits and misses)."""
-        out = []
-        for k in keys.tolist():
-            x = self._items.get((k, which))
-            if x is not None:
-                self._items.move_to_end((k, which))
-            out.append(x)
+    @property
+    def nbytes(self) -> int:
+        return self.rows.numel() * self.rows.element_size()
+
+    def get(self, keys: list[int], which: int) -> list[torch.Tensor | None]:
+        """The cached vector per key (a row of the array, not a copy), None where there is none;
+        counts hits and misses."""
+        out: list[torch.Tensor | None] = []
+        for k in keys:
+            i = self._where.get((k, which))
+            if i is not None:
+                self._where.move_to_end((k, which))
+                out.append(self.rows[i])
+            else:
+                out.append(None)
         hits = sum(x is not None for x in out)
         self.hits, self.misses = self.hits + hits, self.misses + len(out) - hits
         return out
 
-    def put(self, keys: np.ndarray, which: int, features: torch.Tensor) -> None:
-        """Keep row i of `features` [n, D] under keys[i] (a copy, detached), evicting as needed."""
-        for k, x in zip(keys.tolist(), features.detach(), strict=True):
-            if (k, which) in self._items:
+    def put(self, keys: list[int], which: int, features: torch.Tensor) -> None:
+        """Keep row j of `features` [n, width] under keys[j], evicting the least recently used."""
+        features = features.detach().to("cpu", torch.float32)
+        for k, x in zip(keys, features, strict=True):
+            if (k, which) in self._where:
                 continue
-            x = x.clone()
-            self._items[(k, which)] = x
-            self.nbytes += x.nbytes
-        while self.nbytes > self.max_bytes and self._items:
-            _, old = self._items.popitem(last=False)
-            self.nbytes -= old.nbytes
+            if len(self._where) < self.rows.shape[0]:
+                i = len(self._where)
+            elif self.rows.shape[0] < self.max_rows:
+                i = self.rows.shape[0]
+                grown = torch.empty(min(self.max_rows, max(64, 2 * i)), self.width)
+                grown[:i] = self.rows
+                self.rows = grown
+            else:
+                _, i = self._where.popitem(last=False)
+            self.rows[i] = x
+            self._where[(k, which)] = i
 
     def clear(self) -> None:
-        self._items.clear()
-        self.nbytes = 0
+        self._where.clear()
+        self.rows = torch.empty(0, self.width)
 
 
 def t1_agent(checkpoint: str, exploration: ExplorationSpec) -> Agent:
@@ -150,7 +192,7 @@ class AWACLearner:
         self.critic_updates = 0
         self.actor_updates = 0
         cacheable = bool(self.cameras) and model.context_frozen and cfg.feature_cache_bytes > 0
-        self.feature_cache = FeatureCache(cfg.feature_cache_bytes) if cacheable else None
+        self.feature_cache = FeatureCache(cfg.feature_cache_bytes, model.critic_dim) if cacheable else None
 
     # -- batches ----------------------------------------------------------------------------
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict:
@@ -196,34 +238,29 @@ class AWACLearner:
         return observation("obs_state", next_obs=False), observation("next_obs_state", next_obs=True)
 
     # -- updates ----------------------------------------------------------------------------
-    def _features(self, obs: Observation, keys: np.ndarray | None, which: int) -> torch.Tensor:
-        """The critic features of `obs` (no gradients): cached rows from the cache, the others
-        encoded (only those rows) and cached."""
+    def _features(self, obs: Observation, keys: list[int] | None, which: int) -> torch.Tensor:
+        """A VLA's critic features of `obs` (no gradients; the VLM's part of the encode is all they
+        read): with `keys`, cached rows from the cache and the others encoded (only those rows)."""
         model, cache = self.agent.model, self.feature_cache
         if cache is None or keys is None:
-            return model.critic_features(model.encode(obs))
+            return model.critic_features(model.encode_prefix(obs))
         got = cache.get(keys, which)
         missing = [i for i, x in enumerate(got) if x is None]
         if missing:
-            fresh = model.critic_features(model.encode(obs.rows(torch.as_tensor(missing))))
-            cache.put(keys[missing], which, fresh)
+            fresh = model.critic_features(model.encode_prefix(obs.rows(torch.as_tensor(missing))))
+            cache.put([keys[i] for i in missing], which, fresh)
             for i, x in zip(missing, fresh, strict=True):
                 got[i] = x
-        return torch.stack(got).to(self.device)
+        return torch.stack([x.to(self.device) for x in got])
 
-    def update(self, batch: dict[str, np.ndarray], *, actor: bool, keys: np.ndarray | None = None) -> dict[str, float]:
-        """One critic update and, when `actor`, one actor update on the same minibatch. `keys`
-        (int [n], a transition's key in every draw: `Draw.keys`) lets a frozen VLA reuse the
-        pooled features of transitions it has drawn before."""
+    def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
+        """One critic update and, when `actor`, one actor update on the same minibatch."""
         b = self._tensors(batch)
         cfg = self.cfg.loss
         n = b["state"].shape[0]
         model = self.agent.model
         ctx = None  # o_t's context, when the actor step can reuse it
-        if keys is not None:
-            keys = np.asarray(keys, dtype=np.int64)
-            if keys.shape != (n,):
-                raise ValueError(f"keys must be one int per row ({n}), got shape {list(keys.shape)}")
+        keys = transition_keys(batch, self.cameras) if self.feature_cache is not None else None
         with torch.no_grad():
             # the observation features of o_t and o_{t+C} (cached features: the critic never trains
             # the encoder), then the target's embedding of both in one product
@@ -232,7 +269,7 @@ class AWACLearner:
                 if actor and model.context_frozen:  # the actor reads o_t's whole prefix cache
                     ctx = model.encode(b["obs"])
                     obs_features = model.critic_features(ctx)
-                    if self.feature_cache is not None and keys is not None:
+                    if keys is not None:
                         self.feature_cache.put(keys, 0, obs_features)
                 else:
                     obs_features = self._features(b["obs"], keys, 0)
@@ -306,4 +343,4 @@ class AWACLearner:
         self.actor_updates = int(scalars["actor_updates"])
 
 
-__all__ = ["AWACLearner", "AWACUpdateConfig", "FeatureCache", "t1_agent"]
+__all__ = ["AWACLearner", "AWACUpdateConfig", "FeatureCache", "t1_agent", "transition_keys"]

@@ -32,7 +32,7 @@ from services.store import (
 from services.store.images import ImageCoder, image_camera
 from services.store.local_redis import free_port
 from services.store.memory import parse_bytes, redis_memory
-from services.store.replay import KEY_BUFFER_SHIFT, PrefetchSampler
+from services.store.replay import PrefetchSampler
 from services.store.replay_layout import BLOCK_BYTES
 from services.store.retry import Backoff, RedisRetry
 from services.store.serialize import RecordLayout
@@ -200,29 +200,6 @@ def test_sampling_is_uniform_in_each_buffer_and_mixed_half_and_half(redis_client
         n, p = draws * 128, 1 / size
         got = np.array([counts[i] for i in range(lo, hi)])
         assert np.all(np.abs(got - n * p) < 5 * math.sqrt(n * p * (1 - p))), got
-
-
-def test_a_draws_keys_name_each_stored_transition_by_buffer_and_insert_number(redis_client):
-    """Transition k of a buffer (slot k % capacity) has key (buffer << 48) + k in every draw, across
-    a wrapped ring, both buffers, an empty demo buffer and a buffer with images."""
-    online = ReplayBuffer(redis_client, "k-online", capacity=12)
-    demo = ReplayBuffer(redis_client, "k-demo", capacity=8)
-    online.add(_rows(range(30)))  # wrapped twice: holds inserts 18..29
-    sampler = MixedSampler(online, demo)
-    rng = np.random.default_rng(0)
-    alone = sampler.draw(40, rng)  # the demo buffer is empty: every row is online
-    np.testing.assert_array_equal(alone.keys, alone.batch["id"])
-    demo.add(_rows(range(100, 111)))  # wrapped: holds inserts 3..10
-    for _ in range(20):
-        d = sampler.draw(64, rng)
-        ids = d.batch["id"]
-        want = np.where(ids >= 100, (1 << KEY_BUFFER_SHIFT) + ids - 100, ids)
-        np.testing.assert_array_equal(d.keys, want)
-        assert d.keys.dtype == np.int64 and set(ids[:32]) <= set(range(18, 30))
-    images = ReplayBuffer(redis_client, "k-img-online", capacity=5)
-    images.add(_image_rows(list(range(7)), 16, rng))
-    d = MixedSampler(images, ReplayBuffer(redis_client, "k-img-demo", capacity=5)).draw(10, rng)
-    np.testing.assert_array_equal(d.keys, d.batch["id"])
 
 
 def test_a_draw_repeated_with_the_same_generator_state_returns_the_same_rows(redis_client):
@@ -494,9 +471,17 @@ def test_a_writer_naming_no_codec_keeps_the_codec_a_buffer_was_made_with(redis_c
     batch = later.rows([0, 1, 2])
     assert batch["id"].tolist() == [0, 1, 2]
     fresh = ReplayBuffer(redis_client, "c-new", capacity=8)
-    fresh.add(_image_rows([0], 32, rng))
+    written = _image_rows([100], 32, rng)
+    fresh.add(written)
     value = redis_client.get("structrl:replay:c-new:slot:0")
     assert b"\x28\xb5\x2f\xfd" in value and b"\x89PNG" not in value
+    # an old PNG + JPEG buffer and a new Zstandard one are drawn together, each decoded with its codecs
+    batch = MixedSampler(later, fresh).sample(16, rng)
+    _consistent(batch)
+    assert set(batch["id"][8:].tolist()) == {100}
+    np.testing.assert_array_equal(batch["obs_images/base"][8], written["obs_images/base"][0])
+    np.testing.assert_array_equal(batch["next_obs_images/wrist"][8], written["next_obs_images/wrist"][0])
+    assert np.all(batch["obs_images/base"][:8, 2, 2, 0] == batch["id"][:8] % 256)
 
 
 def _same_draw(got, want) -> None:

@@ -182,3 +182,9 @@ def test_two_arms_are_compared_over_seeds_and_over_paired_episodes(tmp_path):
     assert c["episodes"] == {"pairs": 8, **mcnemar_exact(a, b)} and c["episodes"]["only_a"] == 3
     assert c["episodes"]["p"] == 0.25  # 2 * P[Bin(3, 1/2) <= 0]
     assert json.loads((spec.data_dir / "report.json").read_text())["comparisons"] == [c]
+    for label in ("s", "g"):  # neither arm varies over seeds: Welch's df is undefined, written as null
+        for seed in (0, 1):
+            path = spec.data_dir / f"{label}-s{seed}" / "heldout.json"
+            path.write_text(json.dumps({**json.loads(path.read_text()), "success_at_end": 0.5}))
+    text = (spec.data_dir / "report.json").read_text() if report(spec) else ""
+    assert "NaN" not in text and json.loads(text)["comparisons"][0]["welch"]["df"] is None

@@ -133,6 +133,9 @@ def test_bad_segment_frames_and_prompts_are_errors_naming_the_field(checkpoints,
         RolloutQueue(redis_client, "bad", max_staleness=1, image_codec=ImageCodec("jpeg", 90))
     with pytest.raises(SerializationError, match="'images/base': stored bytes are not a png image"):
         decode_frames(ImageCodec("png"), b"not an image", (3, SIZE, SIZE, 3), "images/base")
+    bomb = ImageCodec("zstd").encode(np.zeros((64, 64, 3), np.uint8))
+    with pytest.raises(SerializationError, match=r"'images/base': frames of shape \[100000, 64, 64, 3\] are over"):
+        decode_frames(ImageCodec("zstd"), bomb, (100_000, 64, 64, 3), "images/base")  # a shape the meta claims
     queue = RolloutQueue(redis_client, "bad", max_staleness=1)
     frames = {"images/base": {"shape": [3, SIZE, SIZE, 3], "codec": ["png"]}}
     garbage = {**arrays, "images/base": np.frombuffer(b"not an image", np.uint8)}
