@@ -99,7 +99,7 @@ def main() -> None:
             batch = {k: v[keys] for k, v in pool.items()}
             for cached, learner in learners.items():
                 t0 = time.perf_counter()
-                learner.update(batch, actor=actor, keys=keys if cached else None)
+                learner.update(batch, actor=actor)
                 if step >= args.warmup:
                     times[cached].append(time.perf_counter() - t0)
         phase = "critic_actor" if actor else "critic_only"
