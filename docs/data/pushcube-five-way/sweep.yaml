@@ -18,3 +18,11 @@ arms:
   - {method: flow_sde, label: flow_sde, seeds: [0, 1, 2]}
   - {method: flow_sde_structured, label: flow_sde_structured, seeds: [0, 1, 2]}
   - {method: flow_noise, label: flow_noise, seeds: [0, 1, 2]}
+# the report's tests: structure in the action space, its temporal correlation, structure in the
+# chain, and where the noise goes (action space against the chain; the output against the chain)
+compare:
+  - [structrl, gaussian]
+  - [structrl, structrl_rho_low]
+  - [flow_sde_structured, flow_sde]
+  - [gaussian, flow_sde]
+  - [structrl, flow_noise]
