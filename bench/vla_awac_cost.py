@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import platform
-import shutil
 import statistics
 import subprocess
 import sys
@@ -48,12 +47,10 @@ def _pool(rng: np.random.Generator, n: int, *, state_dim: int, cameras, size: in
 
 
 def main() -> None:
+    from vla_ppo_cost import add_policy_args, one_step_checkpoint  # the bench beside this one
+
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--task", default="PushCube-v1")
-    p.add_argument("--state-dim", type=int, default=25, help="the task's rgb-mode state width (PushCube-v1: 25)")
-    p.add_argument("--cameras", nargs="+", default=["base", "hand"])
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--policy", default="pi0-tiny")
+    add_policy_args(p)
     p.add_argument("--pool", type=int, default=512)
     p.add_argument("--batch", type=int, default=32)
     p.add_argument("--warmup", type=int, default=16)
@@ -64,22 +61,13 @@ def main() -> None:
 
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from vla_demos import synthetic_image_demos
-
     from structrl.agent import ExplorationSpec
     from structrl.envs.instructions import TASK_INSTRUCTIONS
     from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
-    from structrl.sft import SFTConfig, train_sft
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    out = Path(args.out)
-    shutil.rmtree(out, ignore_errors=True)
     cameras = tuple(args.cameras)
-    demos = synthetic_image_demos(out / "demos", task=args.task, cameras=cameras, image_size=args.image_size,
-                                  state_dim=args.state_dim, num=2)  # fmt: skip
-    ckpt = train_sft(SFTConfig(demos=(str(demos),), out_dir=str(out / "sft"), policy=args.policy,
-                               image_size=args.image_size, steps=1, batch_size=4, warmup_steps=1))  # fmt: skip
+    ckpt = one_step_checkpoint(args, Path(args.out))
     rng = np.random.default_rng(0)
     learners = {}
     for cached in (False, True):

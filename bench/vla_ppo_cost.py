@@ -33,13 +33,34 @@ from pathlib import Path
 import numpy as np
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_policy_args(p: argparse.ArgumentParser) -> None:
+    """The options of the policy a VLA bench builds (`one_step_checkpoint`)."""
     p.add_argument("--task", default="PushCube-v1")
     p.add_argument("--state-dim", type=int, default=25, help="the task's rgb-mode state width (PushCube-v1: 25)")
     p.add_argument("--cameras", nargs="+", default=["base", "hand"])
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--policy", default="pi0-tiny")
+
+
+def one_step_checkpoint(args: argparse.Namespace, out: Path) -> Path:
+    """SFT of --policy for one step on two synthetic demos of --task's rgb-mode state with --cameras
+    at --image-size (tests/vla_demos.py's layout), in a fresh `out`: the preset's shapes, not a
+    good policy."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+    from vla_demos import synthetic_image_demos
+
+    from structrl.sft import SFTConfig, train_sft
+
+    shutil.rmtree(out, ignore_errors=True)
+    demos = synthetic_image_demos(out / "demos", task=args.task, cameras=tuple(args.cameras),
+                                  image_size=args.image_size, state_dim=args.state_dim, num=2)  # fmt: skip
+    return train_sft(SFTConfig(demos=(str(demos),), out_dir=str(out / "sft"), policy=args.policy,
+                               image_size=args.image_size, steps=1, batch_size=4, warmup_steps=1))  # fmt: skip
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_policy_args(p)
     p.add_argument("--chunks", type=int, default=8)
     p.add_argument("--segments", type=int, default=4)
     p.add_argument("--epochs", type=int, default=1)
@@ -51,24 +72,15 @@ def main() -> None:
 
     import torch
 
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-    from vla_demos import synthetic_image_demos
-
     from services.store.images import ImageCodec, decode_frames, encode_frames
     from structrl.agent import Agent
     from structrl.envs import ChunkedEnv, EnvSpec
     from structrl.learners.ppo import PPOConfig, PPOLearner
     from structrl.rollout import SegmentCollector
-    from structrl.sft import SFTConfig, train_sft
 
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
-    out = Path(args.out)
-    shutil.rmtree(out, ignore_errors=True)
     cameras = tuple(args.cameras)
-    demos = synthetic_image_demos(out / "demos", task=args.task, cameras=cameras, image_size=args.image_size,
-                                  state_dim=args.state_dim, num=2)  # fmt: skip
-    ckpt = train_sft(SFTConfig(demos=(str(demos),), out_dir=str(out / "sft"), policy=args.policy,
-                               image_size=args.image_size, steps=1, batch_size=4, warmup_steps=1))  # fmt: skip
+    ckpt = one_step_checkpoint(args, Path(args.out))
 
     agent = Agent.from_checkpoint(ckpt).eval()
     spec = agent.observe_in(EnvSpec(task=args.task, backend="cpu"))
