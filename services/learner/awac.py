@@ -195,10 +195,10 @@ class AWACService(ScaffoldedService):
         m.samples_per_insert.set(state.samples_per_insert)
         m.max_samples_per_insert.set(self.limiter.limit.samples_per_insert)
         m.min_size.set(self.limiter.limit.min_size)
-        if (cache := self.learner.feature_cache) is not None:
-            m.feature_cache_bytes.set(cache.nbytes)
-            m.feature_cache_hits.labels("hit").set(cache.hits)
-            m.feature_cache_hits.labels("miss").set(cache.misses)
+        cache = self.learner.feature_cache  # None (all zeros) unless a frozen VLA's features are cached
+        m.feature_cache_bytes.set(cache.nbytes if cache else 0)
+        m.feature_cache_hits.labels("hit").set(cache.hits if cache else 0)
+        m.feature_cache_hits.labels("miss").set(cache.misses if cache else 0)
         if time.monotonic() - self._memory_read_at >= self.cfg.memory_every_s:
             self._memory_read_at = time.monotonic()
             for name, buf in (("online", self.online), ("demo", self.demo)):
