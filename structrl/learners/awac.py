@@ -248,10 +248,11 @@ class AWACLearner:
         missing = [i for i, x in enumerate(got) if x is None]
         if missing:
             fresh = model.critic_features(model.encode_prefix(obs.rows(torch.as_tensor(missing))))
+            fresh = fresh.detach().to("cpu", torch.float32)  # one copy off the device, as the cache holds it
             cache.put([keys[i] for i in missing], which, fresh)
             for i, x in zip(missing, fresh, strict=True):
                 got[i] = x
-        return torch.stack([x.to(self.device) for x in got])
+        return torch.stack(got).to(self.device)  # one copy onto the device, not one per row
 
     def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
         """One critic update and, when `actor`, one actor update on the same minibatch."""
