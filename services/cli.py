@@ -376,7 +376,8 @@ SMALL_BUDGET = QuickstartBudget(demos=10, sft_steps=2000, eval_episodes=50, trai
                                 segment_chunks=None, segments_per_update=24)  # fmt: skip
 # A tiny VLA's, for about 20 min on this shared 2-core CPU (19 min at a load average of 6-9: demos
 # 3, SFT 1, each evaluation 2-3, PPO 10 of which the run's last evaluation 3), where a rendered
-# rollout worker runs 1-5 env steps/s and a demo with both cameras takes 20-90 s, load dependent: 5
+# rollout worker ran 1-5 env steps/s (observing every action; `step_chunk` now renders once a chunk,
+# ~4x that) and a demo with both cameras takes 20-90 s, load dependent: 5
 # demos, 1000 SFT steps of batch 32, 5 held-out episodes per evaluation and 1280 env steps of PPO
 # (4 updates of 8 segments of 8 chunks, the first 2 fitting the fresh critic only). It shows that
 # the job runs with a VLA end to end, not that PPO improves it: two actor updates at the default

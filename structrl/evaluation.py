@@ -181,18 +181,19 @@ def control_freq(env: ChunkedEnv) -> float:
 class RenderingEnv(ChunkedEnv):
     """A ChunkedEnv (created with rendering) that hands every control step's frame to `video`.
 
-    `step_chunk` executes a chunk through `step`, so overriding `step` sees each step of the
-    chunk, the last one before an early stop included, and nothing else.
+    `step` and `step_chunk` execute every action through `_advance` (which leaves the policy's
+    observation out), so overriding it sees each control step of a chunk, the last one before an
+    early stop included, and nothing else.
     """
 
     def __init__(self, spec: EnvSpec) -> None:
         super().__init__(spec, render=True)
         self.video: EpisodeVideo | None = None
 
-    def step(self, action: np.ndarray):
-        out = super().step(action)
+    def _advance(self, action: np.ndarray):
+        out = super()._advance(action)
         if self.video is not None:
-            self.video.add(self.render(), success=bool(out[4][0]))
+            self.video.add(self.render(), success=bool(out[3][0]))
         return out
 
 

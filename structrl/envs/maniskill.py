@@ -18,6 +18,13 @@ Seeding: every `reset` takes an explicit seed per sub-env. ManiSkill auto-resets
 draw from the process-wide torch RNG, so forked workers would replay the same initial states;
 we never rely on auto-reset and always pass seeds derived from (worker seed, episode index).
 
+Chunks render once: `step_chunk` steps the physics, reward and termination for every action of
+a chunk but computes the observation (for RGB: renders every camera, ~50-200 ms a step on
+lavapipe against ~5 ms of physics) only where one is returned: after the chunk's last executed
+action, and on the GPU backend also where a sub-env stops inside the chunk. `_advance` is
+ManiSkill 3.0.1's `BaseEnv.step` and its time-limit wrapper without the observation (the supported
+tasks' rewards read only `info`); tests/test_env_observe.py holds it to the gym env's own `step`.
+
 In-hand starts: PlugCharger-v1 lays the charger on the table, which a policy whose gripper is
 held closed (`pd_ee_delta_pose+fixed_gripper`) could never pick up. The paper's
 plug-charger-in starts with the charger in the hand, so in that mode `reset` grasps it first
@@ -184,6 +191,16 @@ def _np(x) -> np.ndarray:
     return np.asarray(x)
 
 
+def _time_limit(env) -> int | None:
+    """The episode length at which the gym env's time-limit wrapper truncates, if it has one."""
+    while env is not None:
+        limit = getattr(env, "_max_episode_steps", None)
+        if limit is not None:
+            return int(limit)
+        env = getattr(env, "env", None)
+    return None
+
+
 def sensor_order(env) -> list[str]:
     """The ManiSkill sensor names of a (wrapped) env in the order its flattened RGB stacks them."""
     return list(env.unwrapped.scene.sensors)
@@ -248,6 +265,7 @@ class ChunkedEnv:
         self.action_high = high.astype(np.float32)
         self.in_hand_start = self._fixed_gripper and spec.task in IN_HAND_START_TASKS
         self._obs: dict | None = None
+        self._max_episode_steps = _time_limit(env)
         # the flattening wrapper stacks the sensors' RGB along channels, in the scene's sensor order
         self._sensor_order = sensor_order(env) if spec.obs_mode == "rgb" else []
         missing = [c for c in spec.cameras if spec.obs_mode == "rgb" and CAMERA_SENSORS[c] not in self._sensor_order]
@@ -351,23 +369,45 @@ class ChunkedEnv:
             action = np.concatenate([action, grip], axis=-1)
         return action
 
+    def _advance(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """One control step of every sub-env with a [N, D] action, without an observation:
+        (reward, terminated, truncated, success) as [N] arrays and ManiSkill's info, the values
+        the gym env's `step` returns. That step is `BaseEnv.step` (mani-skill is pinned at 3.0.1):
+        the action, the step count, `get_info`, `get_reward`, termination on success or fail, and
+        the time-limit wrapper's truncation at `elapsed_steps >= max_episode_steps`; only its
+        `get_obs` is left to `_observe`. The reward is computed without the observation, which
+        none of the supported tasks' reward functions reads."""
+        sim, n = self.sim, self.spec.num_envs
+        act = self._controller_action(np.asarray(action, np.float32).reshape(n, -1))
+        applied = sim._step_action(act[0] if self.backend == "cpu" else act)  # noqa: SLF001
+        sim._elapsed_steps += 1  # noqa: SLF001
+        info = sim.get_info()
+        reward = sim.get_reward(obs=None, action=applied, info=info)
+        stop = np.zeros(n, bool)
+        for key in ("success", "fail"):
+            if key in info:
+                stop |= _np(info[key]).reshape(n).astype(bool)
+        success = _np(info["success"]).reshape(n).astype(bool) if "success" in info else np.zeros(n, bool)
+        if self._max_episode_steps is None:
+            truncated = np.zeros(n, bool)
+        else:
+            truncated = (_np(sim.elapsed_steps) >= self._max_episode_steps).reshape(-1)
+            truncated = np.broadcast_to(truncated, (n,)).copy()
+        terminated = np.zeros(n, bool) if self.spec.ignore_terminations else stop
+        return _np(reward).reshape(n).astype(np.float32), terminated, truncated, success, info
+
+    def _observe(self, info: dict) -> dict:
+        """The observation of the current state, as the gym env's `step` would return it (the
+        sensors rendered for RGB); it becomes `self._obs`."""
+        raw = self.sim.get_obs(info)
+        self.sim._last_obs = raw  # noqa: SLF001  (what BaseEnv.step keeps; a reset to env states reads it)
+        self._obs = self._convert_obs(self._env.observation(raw) if self.spec.obs_mode == "rgb" else raw)
+        return self._obs
+
     def step(self, action: np.ndarray):
         """One env step with a [N, D] action (clipped to the action space)."""
-        act = self._controller_action(np.asarray(action, np.float32).reshape(self.spec.num_envs, -1))
-        obs, reward, terminated, truncated, info = self._env.step(act[0] if self.backend == "cpu" else act)
-        n = self.spec.num_envs
-        self._obs = self._convert_obs(obs)
-        success = _np(info.get("success", np.zeros(n, bool))).reshape(n).astype(bool)
-        terminated = _np(terminated).reshape(n).astype(bool)
-        if self.spec.ignore_terminations:
-            terminated = np.zeros(n, bool)
-        return (
-            self._obs,
-            _np(reward).reshape(n).astype(np.float32),
-            terminated,
-            _np(truncated).reshape(n).astype(bool),
-            success,
-        )
+        reward, terminated, truncated, success, info = self._advance(action)
+        return self._observe(info), reward, terminated, truncated, success
 
     def step_chunk(self, chunk: np.ndarray) -> ChunkResult:
         """Execute a [N, C, D] (or [C, D] for N=1) chunk; stop early on termination or truncation.
@@ -390,17 +430,24 @@ class ChunkedEnv:
         success_once = np.zeros(n, bool)
         steps = np.zeros(n, np.int64)
         last_obs = _copy_obs(self._obs) if n > 1 else None
+        obs = self._obs
         for i in range(c):
-            obs, r, term, trunc, succ = self.step(chunk[:, i])
+            r, term, trunc, succ, info = self._advance(chunk[:, i])
             rewards[active, i] = r[active]
             steps[active] += 1
             success[active] = succ[active]
             success_once |= succ & active
             terminated |= term & active
             truncated |= trunc & active
-            if last_obs is not None:
-                _assign_rows(last_obs, obs, active)
-            active &= ~(term | trunc)
+            stopped = active & (term | trunc)
+            last = i == c - 1 or not (active & ~stopped).any()
+            # a sub-env's observation is needed where it stops and after the chunk's last action;
+            # the rows still running are overwritten by a later observation
+            if last or stopped.any():
+                obs = self._observe(info)
+                if last_obs is not None:
+                    _assign_rows(last_obs, obs, active)
+            active &= ~stopped
             if not active.any():
                 break
         return ChunkResult(
