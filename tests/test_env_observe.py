@@ -4,6 +4,9 @@ against the ManiSkill gym env's `step`, run action by action on a second env fro
 The reference observes after every action, the env under test only where a chunk returns, so
 equal rewards, flags and observations (state and every camera's pixels, exactly: the CPU physics
 and lavapipe are deterministic) mean that skipping the intermediate observations changed nothing.
+
+The loop over several sub-envs (the GPU backend's) is checked on a scripted env: each sub-env's
+observation must be the one at the step where it stopped.
 """
 
 from __future__ import annotations
@@ -46,10 +49,15 @@ def run_both(spec: EnvSpec, seed: int, actions: np.ndarray, chunk: int) -> list[
     out = []
     with ChunkedEnv(spec) as env:
         ref = Reference(spec)
+        observed = []
+        observe = env._observe
+        env._observe = lambda info: observed.append(1) or observe(info)  # counts the renders
         try:
             assert_same_obs(env.reset(seed), ref.reset(seed))
             for start in range(0, len(actions), chunk):
+                observed.clear()
                 result = env.step_chunk(actions[start : start + chunk])
+                assert len(observed) == 1, "one observation a chunk, where it returns"
                 records, obs = [], None
                 for a in actions[start : start + chunk]:
                     obs, *flags = ref.step(a)
@@ -129,3 +137,73 @@ def test_ignore_terminations_runs_past_success_like_the_gym_step():
     assert sum(len(records) for _, records, _ in chunks) == len(actions)
     assert not any(result.terminated[0] for result, _, _ in chunks)
     assert any(result.success_once[0] for result, _, _ in chunks)
+
+
+@pytest.mark.parametrize(
+    ("task", "control_mode", "reward_mode"),
+    [("StackCube-v1", "pd_ee_delta_pose", "normalized_dense"),
+     ("PegInsertionSide-v1", "pd_ee_delta_pose", "normalized_dense"),
+     ("PlugCharger-v1", "pd_ee_delta_pose+fixed_gripper", "sparse")],  # from its in-hand start; sparse only
+)  # fmt: skip
+def test_the_other_tasks_match_the_gym_step(task, control_mode, reward_mode):
+    # the reward is computed without the observation: every supported task's reads only `info`
+    spec = EnvSpec(task=task, control_mode=control_mode, max_episode_steps=12, reward_mode=reward_mode)
+    actions = np.random.default_rng(1).uniform(-1, 1, (15, spec.groups.action_dim)).astype(np.float32)
+    chunks = run_both(spec, seed=2, actions=actions, chunk=5)
+    check_chunks(chunks)
+    assert sum(len(records) for _, records, _ in chunks) == 12
+    if reward_mode != "sparse":
+        assert any(r[0] != 0 for _, records, _ in chunks for r in records)
+
+
+class ScriptedEnv(ChunkedEnv):
+    """Three sub-envs without a simulator: step t gives every row reward t, row i stops at
+    `stops[i]` (terminated or truncated), and an observation records the step it was taken at."""
+
+    def __init__(self, stops: list[tuple[int, str] | None]) -> None:
+        self.spec = EnvSpec(num_envs=len(stops), backend="gpu")
+        self.action_dim = 2
+        self.stops = stops
+        self.t = 0
+        self.observed: list[int] = []
+        self._obs = self._obs_at(0)
+
+    def _obs_at(self, t: int) -> dict:
+        n = self.spec.num_envs
+        return {"state": np.full((n, 1), t, np.float32), "images": {"base": np.full((n, 2, 2, 3), t, np.uint8)}}
+
+    def _advance(self, action: np.ndarray):
+        self.t += 1
+        ends = [s is not None and s[0] == self.t for s in self.stops]
+        terminated = np.array([e and s[1] == "term" for e, s in zip(ends, self.stops, strict=True)])
+        truncated = np.array([e and s[1] == "trunc" for e, s in zip(ends, self.stops, strict=True)])
+        n = self.spec.num_envs
+        return np.full(n, float(self.t), np.float32), terminated, truncated, terminated.copy(), {}
+
+    def _observe(self, info: dict) -> dict:
+        self.observed.append(self.t)
+        self._obs = self._obs_at(self.t)
+        return self._obs
+
+
+def test_each_sub_env_returns_the_observation_where_it_stopped():
+    env = ScriptedEnv([(2, "term"), (4, "trunc"), None])
+    result = env.step_chunk(np.zeros((3, 5, 2), np.float32))
+    assert env.observed == [2, 4, 5]  # where a row stopped and after the last action, nowhere else
+    np.testing.assert_array_equal(result.obs["state"][:, 0], [2, 4, 5])
+    np.testing.assert_array_equal(result.obs["images"]["base"][:, 0, 0, 0], [2, 4, 5])
+    np.testing.assert_array_equal(env._obs["state"][:, 0], [5, 5, 5])  # every row's current state
+    np.testing.assert_array_equal(result.steps, [2, 4, 5])
+    np.testing.assert_array_equal(result.rewards, [[1, 2, 0, 0, 0], [1, 2, 3, 4, 0], [1, 2, 3, 4, 5]])
+    np.testing.assert_array_equal(result.terminated, [True, False, False])
+    np.testing.assert_array_equal(result.truncated, [False, True, False])
+    np.testing.assert_array_equal(result.success, [True, False, False])
+
+
+def test_a_chunk_that_every_sub_env_leaves_early_stops_at_the_last_one():
+    env = ScriptedEnv([(3, "trunc"), (2, "term"), (3, "term")])
+    result = env.step_chunk(np.zeros((3, 5, 2), np.float32))
+    assert env.observed == [2, 3] and env.t == 3  # no action after every row stopped
+    np.testing.assert_array_equal(result.obs["state"][:, 0], [3, 2, 3])
+    np.testing.assert_array_equal(result.steps, [3, 2, 3])
+    np.testing.assert_array_equal(result.reward, [6, 3, 6])

@@ -400,7 +400,7 @@ class ChunkedEnv:
         """The observation of the current state, as the gym env's `step` would return it (the
         sensors rendered for RGB); it becomes `self._obs`."""
         raw = self.sim.get_obs(info)
-        self.sim._last_obs = raw  # noqa: SLF001  (what BaseEnv.step keeps; a reset to env states reads it)
+        self.sim._last_obs = raw  # noqa: SLF001  (as BaseEnv.step keeps it, for a reset to env states given observations)
         self._obs = self._convert_obs(self._env.observation(raw) if self.spec.obs_mode == "rgb" else raw)
         return self._obs
 
