@@ -48,6 +48,7 @@ from structrl.envs.maniskill import (
     sensor_order,
     split_cameras,
 )
+from structrl.envs.wristcam import use_light_wrist_camera
 
 # Conversion may take a few extra steps per planned step; this cap only bounds a runaway.
 _RECORD_STEP_CAP = 2000
@@ -217,6 +218,8 @@ class _Worker:
         self.plan_env = _ActionLog(joint_env())
         # the replay source carries the recorded env's robot (the wrist-camera Panda for "hand"):
         # its state is copied into the target's, articulation by name
+        if "hand" in cfg.cameras:
+            use_light_wrist_camera()  # the robot make_gym_env gives the target
         self.source_env = joint_env(**({"robot_uids": WRIST_CAMERA_ROBOT} if "hand" in cfg.cameras else {}))
         target, _ = make_gym_env(spec, max_episode_steps=_RECORD_STEP_CAP)
         self.target_env = _StepRecorder(target, cfg.cameras)

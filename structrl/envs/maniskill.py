@@ -42,6 +42,7 @@ import numpy as np
 from structrl.envs.experts import PlugChargerGrasp
 from structrl.envs.groups import FIXED_GRIPPER_SUFFIX, ActionGroups, action_groups
 from structrl.envs.instructions import instruction
+from structrl.envs.wristcam import WRIST_CAMERA_UID, use_light_wrist_camera
 
 # Tasks that need no downloaded assets and that we support and test, with the horizon used for
 # training and evaluation (motion-planned demos run 70-150 steps, longer than ManiSkill's
@@ -63,7 +64,7 @@ IN_HAND_START_TASKS = frozenset({"PlugCharger-v1"})
 PRE_GRASP_MAX_STEPS = 80
 # Our camera names -> ManiSkill's sensor names; "hand" exists on the wrist-camera Panda only.
 CAMERA_SENSORS: dict[str, str] = {"base": "base_camera", "hand": "hand_camera"}
-WRIST_CAMERA_ROBOT = "panda_wristcam"
+WRIST_CAMERA_ROBOT = WRIST_CAMERA_UID
 # How far (m) the charger is moved back towards the robot on each attempt, see `_start_in_hand`.
 PRE_GRASP_RETREATS = (0.0, 0.08)
 
@@ -176,6 +177,7 @@ def make_gym_env(spec: EnvSpec, *, render: bool = False, max_episode_steps: int 
     if spec.obs_mode == "rgb":
         kwargs["sensor_configs"] = dict(width=spec.image_size, height=spec.image_size)
         if "hand" in spec.cameras:
+            use_light_wrist_camera()  # the same robot, its camera housing cheap to render
             kwargs["robot_uids"] = WRIST_CAMERA_ROBOT
     env = gym.make(spec.task, **kwargs)
     if spec.obs_mode == "rgb":
