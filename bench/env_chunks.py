@@ -6,8 +6,11 @@ differ only in how many times the observation is computed, which for RGB means r
 camera. Rounds of the two alternate, so both see the same machine load; the figure to read is
 the per-round ratio.
 
+With `--housing stock` the wrist-camera Panda is ManiSkill's own (its 425,160-triangle RealSense
+housing) instead of the convex hull `structrl.envs.wristcam` draws.
+
 Usage: python bench/env_chunks.py [--task PushCube-v1] [--obs-mode rgb] [--cameras base hand]
-           [--chunk 5] [--rounds 5] [--episodes 2] [--json out.json]
+           [--housing hull|stock] [--chunk 5] [--rounds 5] [--episodes 2] [--json out.json]
 """
 
 from __future__ import annotations
@@ -49,6 +52,7 @@ def main() -> None:
     ap.add_argument("--obs-mode", choices=("state", "rgb"), default="rgb")
     ap.add_argument("--cameras", nargs="+", default=["base", "hand"])
     ap.add_argument("--image-size", type=int, default=64)
+    ap.add_argument("--housing", choices=("hull", "stock"), default="hull", help="the wrist camera's housing mesh")
     ap.add_argument("--chunk", type=int, default=5)
     ap.add_argument("--horizon", type=int, default=50, help="env steps an episode (its time limit)")
     ap.add_argument("--episodes", type=int, default=2, help="episodes of each path per round")
@@ -57,6 +61,14 @@ def main() -> None:
     args = ap.parse_args()
     spec = EnvSpec(task=args.task, obs_mode=args.obs_mode, cameras=tuple(args.cameras), image_size=args.image_size,
                    max_episode_steps=args.horizon, backend="cpu", ignore_terminations=True)  # fmt: skip
+    if args.housing == "stock":
+        from mani_skill.agents.registration import register_agent
+        from mani_skill.agents.robots.panda.panda_wristcam import PandaWristCam
+
+        from structrl.envs.wristcam import use_light_wrist_camera
+
+        use_light_wrist_camera()  # so that make_gym_env's call changes nothing, then ManiSkill's own
+        register_agent(override=True)(PandaWristCam)
     rates: dict[str, list[float]] = {"per_action": [], "per_chunk": []}
     load_start = os.getloadavg()
     with ChunkedEnv(spec) as env:
@@ -71,8 +83,9 @@ def main() -> None:
     ratios = [c / a for a, c in zip(rates["per_action"], rates["per_chunk"], strict=True)]
     out = {
         "task": spec.task, "obs_mode": spec.obs_mode, "cameras": list(spec.cameras) if spec.obs_mode == "rgb" else [],
-        "image_size": spec.image_size, "chunk": args.chunk, "horizon": args.horizon, "episodes": args.episodes,
-        "rounds": args.rounds, "cpus": os.cpu_count(), "load_average": [load_start, os.getloadavg()],
+        "image_size": spec.image_size, "housing": args.housing, "chunk": args.chunk, "horizon": args.horizon,
+        "episodes": args.episodes, "rounds": args.rounds, "cpus": os.cpu_count(),
+        "load_average": [load_start, os.getloadavg()],
         "env_steps_per_s": {k: [round(x, 1) for x in v] for k, v in rates.items()},
         "median_env_steps_per_s": {k: round(statistics.median(v), 1) for k, v in rates.items()},
         "median_ratio": round(statistics.median(ratios), 2),
