@@ -11,8 +11,8 @@ per-record msgpack layout (loaded from a git commit and measured in the same run
   awac       critic updates/s of the learner loop `update(sampler.sample(256))` with the old and the
              new sampler in alternating rounds; the update alone on cached minibatches, against the
              update of --update-baseline's structrl/learners/awac.py with that commit's critic
-             (structrl/algos/awac.py) in alternating rounds (wall-clock and CPU-time ratios);
-             critic + actor
+             (structrl/algos/awac.py) in rotating order (wall-clock and CPU-time ratios), the current
+             update at each of --critic-precisions (float32, bfloat16); critic + actor
   images     two cameras (obs_images/<camera> and next_obs_images/<camera>: four images per
              transition) at 64x64 and 224x224, Zstandard, PNG and JPEG quality 90 (--image-codecs):
              bytes per transition in Redis,
@@ -208,29 +208,32 @@ def awac_section(impls: dict, client, ckpt: str, args, rng, tree: Path) -> dict:
     from structrl.agent import ExplorationSpec
     from structrl.learners.awac import AWACLearner, AWACUpdateConfig, t1_agent
 
-    def make(cls):
+    def make(cls, **cfg):
         torch.manual_seed(0)
-        return cls(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig())
+        return cls(t1_agent(ckpt, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig(**cfg))
 
-    learner = make(AWACLearner)
-    baseline = make(_baseline_learner(tree).AWACLearner)
+    # the current update at each --critic-precisions, and the baseline commit's (float32)
+    learners = {("new" if p == "float32" else f"new_{p}"): make(AWACLearner, critic_precision=p)
+                for p in args.critic_precisions.split(",")}  # fmt: skip
+    learner = next(iter(learners.values()))
+    learners["baseline"] = make(_baseline_learner(tree).AWACLearner)
     samplers = {name: _fill(impl, client, f"a-{name}", args.transitions, rng, ids=False)[2]
                 for name, impl in impls.items()}  # fmt: skip
     cached = [samplers["new"].sample(256, rng) for _ in range(8)]
     for b in cached[:3]:
-        learner.update(b, actor=False)
-        baseline.update(b, actor=False)
+        for lrn in learners.values():
+            lrn.update(b, actor=False)
     loop = {name: [] for name in impls}
-    alone = {"new": [], "baseline": []}
-    cpu = {"new": [], "baseline": []}  # updates per second of the process's CPU time: less sensitive to load
+    alone = {name: [] for name in learners}
+    cpu = {name: [] for name in learners}  # updates per second of the process's CPU time: less sensitive to load
+    order = list(learners.items())
     for rnd in range(args.rounds):
         for name, s in samplers.items():
             t0 = time.perf_counter()
             for _ in range(args.updates):
                 learner.update(s.sample(256, rng), actor=False)
             loop[name].append(args.updates / (time.perf_counter() - t0))
-        pair = (("new", learner), ("baseline", baseline))
-        for name, lrn in pair if rnd % 2 == 0 else pair[::-1]:
+        for name, lrn in order[rnd % len(order):] + order[: rnd % len(order)]:  # each goes first in turn
             t0, c0 = time.perf_counter(), time.process_time()
             for i in range(args.updates):
                 lrn.update(cached[i % len(cached)], actor=False)
@@ -241,12 +244,15 @@ def awac_section(impls: dict, client, ckpt: str, args, rng, tree: Path) -> dict:
     for _ in range(n_actor):
         learner.update(samplers["new"].sample(256, rng), actor=True)
     out = {f"loop_{name}_critic_updates_per_s": float(np.median(r)) for name, r in loop.items()}
-    ratio = [n / b for n, b in zip(alone["new"], alone["baseline"], strict=True)]
-    out |= {"update_alone_critic_updates_per_s": float(np.median(alone["new"])),
-            "update_alone_baseline_critic_updates_per_s": float(np.median(alone["baseline"])),
-            "update_alone_ratio_median": float(np.median(ratio)),
-            "update_alone_cpu_ratio_median": float(np.median([n / b for n, b in zip(cpu["new"], cpu["baseline"],
-                                                                                     strict=True)])),
+    med_ratio = lambda r, a, b: float(np.median([x / y for x, y in zip(r[a], r[b], strict=True)]))  # noqa: E731
+    for name in learners:
+        if name == "baseline":
+            continue
+        suffix = name.removeprefix("new")
+        out |= {f"update_alone{suffix}_critic_updates_per_s": float(np.median(alone[name])),
+                f"update_alone{suffix}_ratio_median": med_ratio(alone, name, "baseline"),
+                f"update_alone{suffix}_cpu_ratio_median": med_ratio(cpu, name, "baseline")}  # fmt: skip
+    out |= {"update_alone_baseline_critic_updates_per_s": float(np.median(alone["baseline"])),
             "update_baseline": args.update_baseline, "torch_threads": torch.get_num_threads(),
             "loop_new_critic_actor_updates_per_s": n_actor / (time.perf_counter() - t0),
             "rounds": {"loop": loop, "alone": alone, "alone_cpu": cpu}}  # fmt: skip
@@ -383,6 +389,8 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--updates", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the learner")
+    ap.add_argument("--critic-precisions", default="float32,bfloat16",
+                    help="awac: the current update at each of these (AWACUpdateConfig.critic_precision)")  # fmt: skip
     ap.add_argument("--http-batches", type=int, default=40)
     ap.add_argument("--images", choices=("maniskill", "synthetic"), default="maniskill")
     ap.add_argument("--image-transitions", type=int, default=1024)

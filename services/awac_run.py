@@ -23,7 +23,7 @@ from services.store import connect
 from services.store.keys import check_name
 from structrl.algos.awac import AWACConfig
 from structrl.checkpoint import is_checkpoint, load_checkpoint
-from structrl.learners.awac import AWACUpdateConfig
+from structrl.learners.awac import AWACUpdateConfig, CriticPrecision
 
 log = logging.getLogger("structrl.awac")
 
@@ -56,6 +56,9 @@ class AWACOptions:
     critic_lr: float = AWACUpdateConfig.critic_lr
     # a frozen VLA's pooled features of drawn transitions kept in the learner's memory (0: none)
     feature_cache_bytes: int = AWACUpdateConfig.feature_cache_bytes
+    # the critic's matrix products in bfloat16 (weights, losses and the actor stay float32): about
+    # 1.8x the critic updates/s on a CPU with AVX512-BF16 (docs/RESULTS.md, "Replay")
+    critic_precision: CriticPrecision = AWACUpdateConfig.critic_precision
     gamma: float = AWACConfig.gamma
     device: str = AWACLearnerConfig.device
     # draw the next minibatch during each update (same rows, one update earlier): for image replays
@@ -153,7 +156,7 @@ def _start(cmd: AWACRunConfig) -> AWACService:
     cfg = AWACLearnerConfig(
         checkpoint=cmd.checkpoint, run_dir=str(cmd.run_dir), task=cmd.task, method=cmd.method, sigma=cmd.sigma,
         awac=AWACUpdateConfig(loss=AWACConfig(gamma=cmd.gamma), actor_lr=cmd.actor_lr, critic_lr=cmd.critic_lr,
-                              feature_cache_bytes=cmd.feature_cache_bytes),
+                              feature_cache_bytes=cmd.feature_cache_bytes, critic_precision=cmd.critic_precision),
         batch_size=cmd.batch_size, utd=cmd.utd, critic_warmup=cmd.critic_warmup, min_transitions=cmd.min_transitions,
         publish_every=cmd.publish_every, checkpoint_every=cmd.checkpoint_every, keep_versions=cmd.keep_versions,
         device=cmd.device, seed=cmd.seed, metrics_port=cmd.metrics_port, prefetch=cmd.prefetch,

@@ -133,3 +133,33 @@ def test_the_learners_critic_path_equals_q_and_v_in_values_and_gradients():
 def test_polyak_update_needs_matching_modules():
     with pytest.raises(ValueError, match="parameters"):
         polyak_update(ChunkCritic(8, 4, 3, hidden=8, gru=4), torch.nn.Linear(2, 2), 0.1)
+
+
+def test_under_bf16_autocast_the_critic_runs_in_bf16_and_returns_float32_values_near_float32():
+    """The learner's critic path under `torch.autocast(bfloat16)` (AWACUpdateConfig.critic_precision):
+    V and Q come out float32 (the output layers run in float32), near the float32 path's values,
+    and every parameter's gradient is float32 and points the float32 gradient's way."""
+    torch.manual_seed(2)
+    critic = ChunkCritic(feature_dim=64, state_dim=12, action_dim=7, hidden=256, gru=128)
+    with torch.no_grad():
+        critic.value.bias.fill_(30.0)  # values of the size returns reach: bf16 would round them to 0.125
+    inputs, chunk = torch.randn(256, 76), 0.5 * torch.randn(256, 5, 7)
+    params = list(critic.parameters())
+
+    def forward():
+        emb = critic.embed(inputs)
+        q, v = critic.twin_q(emb, chunk), critic.value_of(emb)
+        return q, v, torch.autograd.grad((q[:, 0] - 0.5 * q[:, 1] + v).pow(2).mean(), params)
+
+    q32, v32, g32 = forward()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        q16, v16, g16 = forward()
+    assert q16.dtype == v16.dtype == torch.float32
+    assert not torch.equal(q16, q32) and not torch.equal(v16, v32)  # it did compute in bf16
+    torch.testing.assert_close(v16, v32, rtol=0, atol=0.05)
+    torch.testing.assert_close(q16, q32, rtol=0, atol=0.05)
+    for (name, p), a, b in zip(critic.named_parameters(), g16, g32, strict=True):
+        assert a.dtype == p.dtype == torch.float32, name
+        rel = float((a - b).norm() / b.norm())
+        cos = float(torch.nn.functional.cosine_similarity(a.flatten(), b.flatten(), dim=0))
+        assert rel < 0.05 and cos > 0.998, (name, rel, cos)

@@ -283,3 +283,33 @@ def test_prompts_round_trip_through_fixed_width_rows_and_bad_ones_are_named():
         unpack_prompts(bad, packed[PROMPT_LEN])
     with pytest.raises(ValueError, match="lengths must lie in"):
         unpack_prompts(packed[PROMPT], packed[PROMPT_LEN] + 1)
+
+
+def test_a_bf16_critic_update_tracks_the_float32_reference_and_keeps_float32_state(checkpoint):
+    """critic_precision="bfloat16": from the same weights and minibatches the learner's losses and
+    diagnostics stay within 2 % of the float32 reference's step by step (the actor step, float32,
+    included), while its parameters, targets and optimiser states stay float32."""
+    cfg = AWACUpdateConfig(critic_hidden=48, critic_precision="bfloat16")
+    torch.manual_seed(3)
+    fast = AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), cfg, seed=5)
+    ref = _learner(checkpoint)
+    rng = np.random.default_rng(1)
+    differs = False
+    for step in range(6):
+        batch = _batch(rng, 64)
+        got = fast.update(batch, actor=step >= 3)
+        want = reference_update(ref, batch, actor=step >= 3)
+        assert got.keys() == want.keys()
+        for k in ("loss_q", "loss_v", "critic_grad_norm", "q_mean", "v_mean", "target_mean"):
+            assert got[k] == pytest.approx(want[k], rel=0.02, abs=2e-3), (step, k)
+        differs |= got["loss_q"] != want["loss_q"]
+    assert differs  # the bf16 path is not the float32 one
+    for module in (fast.critic, fast.target, fast.agent.model):
+        assert all(p.dtype == torch.float32 for p in module.parameters())
+    for st in fast.critic_opt.state_dict()["state"].values():
+        assert st["exp_avg"].dtype == st["exp_avg_sq"].dtype == torch.float32
+
+
+def test_an_unknown_critic_precision_is_refused_by_name():
+    with pytest.raises(ValueError, match="critic_precision"):
+        AWACUpdateConfig(critic_precision="float16")

@@ -111,3 +111,34 @@ def test_the_critics_fast_path_equals_two_separate_twins_in_values_and_gradients
     tol = F64 if dtype == torch.float64 else F32
     for name, g in got.items():
         torch.testing.assert_close(g, want[name], **tol, msg=lambda m, name=name: f"{name}: {m}")
+
+
+def _cosine(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.nn.functional.cosine_similarity(a.flatten().double(), b.flatten().double(), dim=0))
+
+
+@pytest.mark.parametrize("c", [1, 5])
+def test_in_bfloat16_the_recurrence_and_its_backward_stay_near_nn_gru_in_float64(c):
+    """The AWAC critic's bf16 path runs the recurrence, forward and hand-written backward, in
+    bfloat16 (8-bit mantissa: ~0.4 % a rounding); against float64 `nn.GRU` the hidden state and
+    every gradient stay within a few roundings, and the gradients point the same way."""
+    torch.manual_seed(10 + c)
+    gru = nn.GRU(7, 128, batch_first=True).double()
+    chunk = torch.randn(256, c, 7, dtype=torch.float64, requires_grad=True)
+    probe = torch.randn(256, 128, dtype=torch.float64)
+    inputs = [chunk, *gru.parameters()]
+    want = gru(chunk)[1][-1]
+    want_grads = torch.autograd.grad((want * probe).sum(), inputs)
+    low = [x.detach().to(torch.bfloat16).requires_grad_() for x in inputs]
+    got = gru_final_hidden(*low)
+    assert got.dtype == torch.bfloat16
+    got_grads = torch.autograd.grad((got * probe.to(torch.bfloat16)).sum(), low)
+    assert (got.double() - want).abs().max() < 0.03  # |h| < 1
+    names = ["chunk"] + [name for name, _ in gru.named_parameters()]
+    for name, a, b in zip(names, got_grads, want_grads, strict=True):
+        assert a.dtype == torch.bfloat16, name
+        if not b.any():  # C = 1: W_hh meets only h_0 = 0
+            assert not a.any(), name
+            continue
+        rel = float((a.double() - b).norm() / b.norm())
+        assert rel < 0.03 and _cosine(a, b) > 0.999, (name, rel)

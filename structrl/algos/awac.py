@@ -11,7 +11,8 @@ executed (fewer when the episode ended inside the chunk):
   actor          L = -E[w_t log pi(a_t | o_t, x_1)]   (the weight is a constant)
 A truncated chunk (time limit) bootstraps; only termination stops it. The critic reads cached
 observation features (the flow model's pooled context, no gradient), the raw state, and the
-whole chunk through a GRU over its C positions.
+whole chunk through a GRU over its C positions. Under the caller's autocast (bf16) the critic's
+matrix products and its GRU run in that dtype, its outputs V and Q in float32.
 
 Losses are pure functions returning named terms and diagnostics; the caller steps optimisers.
 """
@@ -141,19 +142,38 @@ class ChunkCritic(nn.Module):
         return self.trunk(inputs)
 
     def value_of(self, embedding: torch.Tensor) -> torch.Tensor:
-        """V [N] from `embed`'s output."""
-        return self.value(embedding).squeeze(-1)
+        """V [N] from `embed`'s output, in float32 under an autocast too."""
+        return _output_layer(embedding, self.value.weight, self.value.bias).squeeze(-1)
 
     def twin_q(self, embedding: torch.Tensor, chunk: torch.Tensor) -> torch.Tensor:
         """[B, 2]: (Q1, Q2) from `embed`'s output and chunks [B, C, D], both heads in one product;
-        the chunk encoder's weights run through `gru_final_hidden` (its backward by hand)."""
+        the chunk encoder's weights run through `gru_final_hidden` (its backward by hand), in the
+        autocast dtype where one is on; the Q values are float32 either way."""
         enc = self.chunk_encoder
-        h = gru_final_hidden(chunk, enc.weight_ih_l0, enc.weight_hh_l0, enc.bias_ih_l0, enc.bias_hh_l0)
-        x = torch.cat([embedding, h], dim=-1)
+        weights = (enc.weight_ih_l0, enc.weight_hh_l0, enc.bias_ih_l0, enc.bias_hh_l0)
+        device = chunk.device.type
+        if torch.is_autocast_enabled(device):
+            # autocast does not reach into an autograd Function's backward: the recurrence gets its
+            # inputs in the autocast dtype and runs (forward and backward) in it; the casts are
+            # autograd nodes, so the float32 weights receive float32 gradients
+            dtype = torch.get_autocast_dtype(device)
+            with torch.autocast(device, enabled=False):
+                h = gru_final_hidden(chunk.to(dtype), *(w.to(dtype) for w in weights))
+        else:
+            h = gru_final_hidden(chunk, *weights)
+        x = torch.cat([embedding.to(h.dtype), h], dim=-1)
         (l1, _, o1), (l2, _, o2) = self.q_heads
         hidden = F.silu(F.linear(x, torch.cat([l1.weight, l2.weight]), torch.cat([l1.bias, l2.bias])))
         # the two output rows act on their own head's half: a [2, 2 hidden] block-diagonal map
-        return F.linear(hidden, torch.block_diag(o1.weight, o2.weight), torch.cat([o1.bias, o2.bias]))
+        return _output_layer(hidden, torch.block_diag(o1.weight, o2.weight), torch.cat([o1.bias, o2.bias]))
+
+
+def _output_layer(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """An output layer in its weights' dtype (float32) whatever the autocast: the critic's values
+    are regression targets and advantages, which bf16's 8-bit mantissa would round (a Q of 60 to
+    steps of 0.25)."""
+    with torch.autocast(x.device.type, enabled=False):
+        return F.linear(x.to(weight.dtype), weight, bias)
 
 
 def make_target(module: nn.Module) -> nn.Module:

@@ -29,9 +29,11 @@ prefix cache it reads.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 import torch
@@ -52,6 +54,9 @@ from structrl.train_state import (
 )
 from structrl.transitions import PROMPT, PROMPT_LEN, image_field, unpack_prompts
 
+CriticPrecision = Literal["float32", "bfloat16"]
+CRITIC_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> autocast dtype
+
 
 @dataclass(frozen=True)
 class AWACUpdateConfig:
@@ -65,12 +70,19 @@ class AWACUpdateConfig:
     # a frozen VLA's pooled features kept by transition (0: none); 1 GiB holds 131k observations at
     # pi0's width (2048 floats), 4M at the tiny presets'
     feature_cache_bytes: int = 1 << 30
+    # the dtype of the critic's matrix products (its forward and backward, online and target);
+    # its weights, optimiser, losses and outputs stay float32, and the actor's update is float32.
+    # "bfloat16" is for a CPU with AVX512-BF16 or AMX, or a GPU (docs/RESULTS.md, "Replay")
+    critic_precision: CriticPrecision = "float32"
 
     def __post_init__(self) -> None:
         if not (self.actor_lr >= 0 and self.critic_lr >= 0 and self.grad_clip > 0 and self.critic_hidden >= 1):
             raise ValueError("need actor_lr, critic_lr >= 0, grad_clip > 0 and critic_hidden >= 1")
         if self.feature_cache_bytes < 0:
             raise ValueError(f"feature_cache_bytes must be >= 0, got {self.feature_cache_bytes}")
+        if self.critic_precision not in CRITIC_PRECISIONS:
+            known = list(CRITIC_PRECISIONS)
+            raise ValueError(f"critic_precision must be one of {known}, got {self.critic_precision!r}")
 
 
 FEATURE_KEY_FIELDS = ("obs_state", "next_obs_state", "action", "latent", "rewards", "steps", "done", PROMPT,
@@ -254,6 +266,12 @@ class AWACLearner:
                 got[i] = x
         return torch.stack(got).to(self.device)  # one copy onto the device, not one per row
 
+    def _critic_precision(self) -> contextlib.AbstractContextManager:
+        dtype = CRITIC_PRECISIONS[self.cfg.critic_precision]
+        if dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self.device.type, dtype=dtype)
+
     def update(self, batch: dict[str, np.ndarray], *, actor: bool) -> dict[str, float]:
         """One critic update and, when `actor`, one actor update on the same minibatch."""
         b = self._tensors(batch)
@@ -278,13 +296,15 @@ class AWACLearner:
             else:  # in one encoder call
                 features = model.critic_features(model.encode(Observation(state=states)))
             inputs = torch.cat([features, states], dim=-1)
-            target_embedding = self.target.embed(inputs)
-            v_next = self.target.value_of(target_embedding[n:])
+            with self._critic_precision():
+                target_embedding = self.target.embed(inputs)
+                v_next = self.target.value_of(target_embedding[n:])
+                q_min = self.target.twin_q(target_embedding[:n], b["action"]).amin(dim=-1)
             y = q_target(b["rewards"], b["steps"], b["terminal"], v_next, cfg.gamma)
-            q_min = self.target.twin_q(target_embedding[:n], b["action"]).amin(dim=-1)
-        embedding = self.critic.embed(inputs[:n])  # one trunk pass for V and both Q heads
-        q = self.critic.twin_q(embedding, b["action"])
-        v = self.critic.value_of(embedding)
+        with self._critic_precision():  # V and Q come out float32 (ChunkCritic), the losses are float32
+            embedding = self.critic.embed(inputs[:n])  # one trunk pass for V and both Q heads
+            q = self.critic.twin_q(embedding, b["action"])
+            v = self.critic.value_of(embedding)
         terms = critic_losses(q[:, 0], q[:, 1], v, q_min, y, cfg)
         self.critic_opt.zero_grad(set_to_none=True)
         (terms.loss_q + terms.loss_v).backward()

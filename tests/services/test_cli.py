@@ -73,6 +73,14 @@ def test_awac_options_pass_through_the_learner_command_line():
                     "--actor-lr", "0.0001", "--prefetch"]  # fmt: skip
     assert tyro.cli(AWACOptions, args=argv) == opts
     assert AWACOptions().to_argv() == []
+    bf16 = AWACOptions(critic_precision="bfloat16")
+    assert bf16.to_argv() == ["--critic-precision", "bfloat16"]
+    assert tyro.cli(AWACOptions, args=bf16.to_argv()) == bf16
+
+
+def test_an_unknown_critic_precision_is_a_usage_error_naming_the_flag():
+    r = _structrl("awac", "--checkpoint", "x", "--critic-precision", "float16")
+    assert r.returncode == 2 and "--critic-precision" in r.stderr
 
 
 def test_demos_that_record_images_get_a_folder_of_their_own():
