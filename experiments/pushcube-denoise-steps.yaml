@@ -12,3 +12,5 @@ seeds: [0, 1, 2]
 grid:
   method: [structrl]
   denoise_steps: [2, 3, 4, 5]
+compare: [[structrl-denoise_steps2, structrl-denoise_steps4], [structrl-denoise_steps3, structrl-denoise_steps4],
+          [structrl-denoise_steps5, structrl-denoise_steps4]]

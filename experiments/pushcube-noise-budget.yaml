@@ -18,3 +18,5 @@ grid:
   method: [structrl]
   ppo.regularizer.budget: [0.0, 0.1]
   ppo.noise_lr: [1.0e-4, 1.0e-3]
+compare: [[structrl-budget0-noise_lr0.0001, structrl-budget0.1-noise_lr0.0001],
+          [structrl-budget0-noise_lr0.001, structrl-budget0.1-noise_lr0.001]]
