@@ -64,3 +64,24 @@ def test_corrector_demos_record_the_base_and_hand_cameras(tmp_path):
     assert base.shape == hand.shape == (steps + 1, 32, 32, 3)
     assert not np.array_equal(base, hand)
     assert json.loads((out / "trajectory.json").read_text())["env_info"]["cameras"] == ["base", "hand"]
+
+
+def test_planner_demos_with_the_hand_camera_plan_on_the_wrist_camera_panda_and_run_as_long():
+    """With "hand" the planner, the replay source and the recorded env are one robot, the
+    wrist-camera Panda (its camera link weighs 0.564 kg at the hand). A path planned on the bare
+    Panda and replayed on it lagged, and the conversion to end-effector actions repeated steps to
+    catch up: those demos ran ~50 % longer than the bare Panda's (85-105 steps against 55-74)."""
+    from structrl.data.demos import _Worker
+    from structrl.envs.wristcam import WRIST_CAMERA_UID
+
+    with_hand = _Worker(DemoConfig(task="PushCube-v1", num_demos=1, cameras=("base", "hand"), image_size=16))
+    bare = _Worker(DemoConfig(task="PushCube-v1", num_demos=1, cameras=("base",), image_size=16))
+    envs = (with_hand.plan_env, with_hand.source_env, with_hand.target_env)
+    assert [e.unwrapped.agent.uid for e in envs] == [WRIST_CAMERA_UID] * 3
+    assert bare.plan_env.unwrapped.agent.uid == "panda"
+    lengths = {}
+    for name, worker in (("hand", with_hand), ("bare", bare)):
+        ep = worker(0)
+        assert ep is not None, name
+        lengths[name] = len(ep.actions)
+    assert abs(lengths["hand"] - lengths["bare"]) <= 0.1 * lengths["bare"], lengths

@@ -45,9 +45,9 @@ def test_the_copy_differs_from_maniskills_urdf_in_the_housings_visual_mesh_only(
                     assert ET.tostring(ea) == ET.tostring(eb)
                 elif ma == HOUSING_MESH:
                     changed.append((a.get("name"), kind))
-                    assert Path(mb).name == "d415_hull.stl" and Path(mb).is_file()
-                else:  # the same file, named by absolute path
-                    assert Path(mb) == SOURCE.parent / ma and Path(mb).is_file()
+                    assert mb == "d415_hull.stl" and (path.parent / mb).is_file()
+                else:  # the same file, under its own name through a link to ManiSkill's assets
+                    assert mb == ma and (path.parent / mb).resolve() == (SOURCE.parent / ma).resolve()
                 assert _origin(ea) == _origin(eb)
     assert changed == [("camera_link", "visual")]
     assert (path.parent / SOURCE.with_suffix(".srdf").name).read_bytes() == SOURCE.with_suffix(".srdf").read_bytes()

@@ -215,12 +215,16 @@ class _Worker:
                 **robot,
             )
 
-        self.plan_env = _ActionLog(joint_env())
-        # the replay source carries the recorded env's robot (the wrist-camera Panda for "hand"):
-        # its state is copied into the target's, articulation by name
+        # the planner, the replay source and the recorded target share one robot (the wrist-camera
+        # Panda for "hand", whose camera link weighs 0.564 kg at the hand): a joint path planned on
+        # the bare Panda and replayed on it lags, and the conversion to end-effector actions then
+        # repeats steps until it catches up; the source's state is copied into the target's,
+        # articulation by name
         if "hand" in cfg.cameras:
             use_light_wrist_camera()  # the robot make_gym_env gives the target
-        self.source_env = joint_env(**({"robot_uids": WRIST_CAMERA_ROBOT} if "hand" in cfg.cameras else {}))
+        robot = {"robot_uids": WRIST_CAMERA_ROBOT} if "hand" in cfg.cameras else {}
+        self.plan_env = _ActionLog(joint_env(**robot))
+        self.source_env = joint_env(**robot)
         target, _ = make_gym_env(spec, max_episode_steps=_RECORD_STEP_CAP)
         self.target_env = _StepRecorder(target, cfg.cameras)
 

@@ -10,10 +10,12 @@ base-camera pixel (by 17 of 255) and no hand-camera pixel.
 `use_light_wrist_camera()` registers, under ManiSkill's own uid "panda_wristcam" (so the tasks'
 robot-specific set-up, keyframes and the motion planner's SRDF still apply), a subclass whose URDF
 is a copy of panda_v3.urdf that differs in one visual mesh: the housing's convex hull. Links,
-joints, inertias and every collision shape are ManiSkill's, so physics is unchanged. The copy and
-the hull are written once into the user's cache directory (`STRUCTRL_CACHE`, else
-`$XDG_CACHE_HOME/structrl`, else `~/.cache/structrl`), keyed by the mani-skill version and the
-source files' contents; concurrent processes write to temporary names and rename into place.
+joints, inertias and every collision shape are ManiSkill's, so physics is unchanged; the other
+meshes keep their relative names, through links to ManiSkill's asset folders, so that ManiSkill's
+motion planner (mplib) loads the copy as it loads the original. The copy and the hull are written
+once into the user's cache directory (`STRUCTRL_CACHE`, else `$XDG_CACHE_HOME/structrl`, else
+`~/.cache/structrl`), keyed by a layout version, the mani-skill version and the source files'
+contents; concurrent processes write to temporary names and rename into place.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from pathlib import Path
 WRIST_CAMERA_UID = "panda_wristcam"
 HOUSING_MESH = "realsense2_description/meshes/d415.stl"
 _registered = False
+_LAYOUT = b"2: relative mesh names through links"  # part of the cache key: a new layout, a new copy
 
 
 def cache_dir() -> Path:
@@ -38,8 +41,8 @@ def cache_dir() -> Path:
 
 def light_urdf(source_urdf: Path, out_dir: Path) -> Path:
     """A copy of the wrist-camera Panda's URDF in `out_dir` whose camera housing is its convex
-    hull, with every other mesh named by absolute path (ManiSkill's own files) and the SRDF beside
-    it under the same stem (the motion planner finds it by name). Returns the URDF's path; an
+    hull, every other mesh under its own relative name through links to ManiSkill's asset folders,
+    and the SRDF beside it under the same stem (the motion planner finds it by name). Returns the URDF's path; an
     existing copy of the same sources is reused."""
     import mani_skill
     import trimesh
@@ -50,6 +53,7 @@ def light_urdf(source_urdf: Path, out_dir: Path) -> Path:
         raise RuntimeError(f"{source_urdf} no longer draws the camera housing with {HOUSING_MESH}")
     srdf = source_urdf.with_suffix(".srdf")
     digest = hashlib.blake2b(digest_size=8)
+    digest.update(_LAYOUT)
     for f in (source_urdf, srdf, assets / HOUSING_MESH):
         digest.update(f.read_bytes())
     target = out_dir / f"panda_wristcam-mani_skill-{mani_skill.__version__}-{digest.hexdigest()}"
@@ -61,13 +65,14 @@ def light_urdf(source_urdf: Path, out_dir: Path) -> Path:
     hull = trimesh.load(assets / HOUSING_MESH, force="mesh").convex_hull
     hull.export(staging / "d415_hull.stl")
 
-    def absolute(match: re.Match) -> str:
-        name = match.group(1)
-        if name == HOUSING_MESH:
-            return f'filename="{target / "d415_hull.stl"}"'
-        return f'filename="{name if os.path.isabs(name) else assets / name}"'
-
-    (staging / source_urdf.name).write_text(re.sub(r'filename="([^"]*)"', absolute, urdf_text))
+    # every other mesh keeps its relative name, reached through a link to its folder of ManiSkill's
+    # assets: mplib (the motion planner) reads a mesh relative to the URDF's folder, and its
+    # collision meshes' convex versions (<mesh>.convex.stl) are ManiSkill's files beside them
+    names = re.findall(r'filename="([^"]*)"', urdf_text)
+    for top in sorted({Path(n).parts[0] for n in names if n != HOUSING_MESH and not os.path.isabs(n)}):
+        (staging / top).symlink_to(assets / top, target_is_directory=True)
+    text = urdf_text.replace(f'filename="{HOUSING_MESH}"', 'filename="d415_hull.stl"')
+    (staging / source_urdf.name).write_text(text)
     (staging / srdf.name).write_bytes(srdf.read_bytes())
     try:
         os.rename(staging, target)  # atomic; another process may have got there first
