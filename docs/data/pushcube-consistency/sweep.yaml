@@ -11,3 +11,6 @@ seeds: [0, 1, 2]
 grid:
   method: [structrl]
   consistency: [last_last, 2ndlast_2ndlast, 2ndlast_last, random_last]
+compare: [[structrl-consistency2ndlast_2ndlast, structrl-consistencylast_last],
+          [structrl-consistency2ndlast_last, structrl-consistencylast_last],
+          [structrl-consistencyrandom_last, structrl-consistencylast_last]]
