@@ -50,6 +50,8 @@ from structrl.checkpoint import load_task_checkpoint
 from structrl.envs.maniskill import EnvSpec
 from structrl.learners.ppo import PPOConfig
 
+COLLECTIONS = ("async", "lockstep")  # TrainConfig.collection
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -86,7 +88,13 @@ class TrainConfig:
     max_episode_steps: int | None = None  # None: the task preset's
     reward_mode: str | None = None  # None: the task preset's
     ppo: PPOConfig = field(default_factory=PPOConfig)
-    max_staleness: int = 1
+    max_staleness: int = 1  # async collection: segments up to this many versions behind are used
+    # "async": workers collect without pause, each with the newest weights it has, and the learner
+    # takes the first segments to arrive (up to max_staleness versions old); "lockstep": every
+    # update takes segments_per_update / workers segments from each worker, all collected with
+    # the current version (staleness 0), in worker order, so that on the CPU backend a run is a
+    # function of its configuration and seed (docs/ARCHITECTURE.md, "Lock-step collection")
+    collection: str = "async"
     keep_versions: int | None = 50  # weight versions kept in Redis (and every queued evaluation's)
     seed: int = 0
     run_id: str | None = None  # default: <method>-<task>-s<seed>
@@ -115,6 +123,16 @@ class TrainConfig:
             raise ValueError("eval_every and checkpoint_every must be >= 1")
         rollout_image_codec(self.rollout_images)  # validates
         parse_bytes(self.redis_maxmemory)
+        if self.collection not in COLLECTIONS:
+            raise ValueError(f"collection must be one of {list(COLLECTIONS)}, got {self.collection!r}")
+        if self.collection == "lockstep" and self.segments_per_update % self.workers:
+            raise ValueError(f"collection 'lockstep' needs segments_per_update ({self.segments_per_update}) "
+                             f"to be a multiple of workers ({self.workers})")  # fmt: skip
+
+    @property
+    def staleness(self) -> int:
+        """The staleness the queue admits: max_staleness, or 0 in lock step."""
+        return 0 if self.collection == "lockstep" else self.max_staleness
 
 
 @dataclass
@@ -249,7 +267,7 @@ class Trainer:
         envs = train_env.num_envs
         learner_cfg = PPOLearnerConfig(
             checkpoint=cfg.checkpoint, task=cfg.task, run_dir=str(self.run_dir), exploration=self.exploration,
-            ppo=cfg.ppo, segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.max_staleness,
+            ppo=cfg.ppo, segments_per_update=cfg.segments_per_update * envs, max_staleness=cfg.staleness,
             keep_versions=cfg.keep_versions, torch_threads=cfg.torch_threads, seed=cfg.seed,
         )  # fmt: skip
         learner = (
@@ -260,8 +278,9 @@ class Trainer:
         ray.get(learner.state.remote())  # the first version is published before workers start
         worker_cfg = WorkerConfig(
             checkpoint=cfg.checkpoint, env=train_env, task=cfg.task, rollout_images=cfg.rollout_images,
-            exploration=self.exploration, segment_chunks=self.segment_chunks, max_staleness=cfg.max_staleness,
+            exploration=self.exploration, segment_chunks=self.segment_chunks, max_staleness=cfg.staleness,
             torch_threads=cfg.torch_threads,
+            segments_per_version=cfg.segments_per_update // cfg.workers if cfg.collection == "lockstep" else None,
         )  # fmt: skip
         # max_concurrency=2: `ping` answers while `run` collects (two threads in the actor)
         worker_gpus = 0.5 / cfg.workers if sim_gpu else 0

@@ -16,11 +16,12 @@ from dataclasses import dataclass, field
 from functools import partial
 
 import numpy as np
+import torch
 
 from services.learner.scaffold import LearnerScaffold, ScaffoldedService
 from services.metrics import LearnerMetrics
 from services.process import init_process
-from services.store import RolloutQueue, connect
+from services.store import RolloutBatch, RolloutQueue, connect
 from structrl.agent import Agent, ExplorationSpec
 from structrl.checkpoint import load_task_checkpoint
 from structrl.learners.ppo import PPOConfig, PPOLearner
@@ -60,6 +61,7 @@ class PPOLearnerService(ScaffoldedService):
         self.redis = self.scaffold.redis
         self.queue = RolloutQueue(self.client, run_id, max_staleness=cfg.max_staleness)
         start = load_task_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.task)
+        torch.manual_seed(cfg.seed)  # the heads an SFT checkpoint lacks (value, noise) start from the run's seed
         agent = Agent.from_checkpoint(start, cfg.exploration)
         self.learner = PPOLearner(agent, cfg.ppo, device=self.scaffold.device, seed=cfg.seed)
         extra = self.scaffold.restore(self.learner)
@@ -80,18 +82,20 @@ class PPOLearnerService(ScaffoldedService):
 
     def step(self, *, timeout: float = 600.0) -> dict:
         """Gather `segments_per_update` fresh segments, update, publish; returns statistics."""
-        segments: list[Segment] = []
-        versions: list[int] = []
+        batches: list[RolloutBatch] = []
         start, outages = time.monotonic(), self.redis.waited_s
-        while len(segments) < self.cfg.segments_per_update:
+        while len(batches) < self.cfg.segments_per_update:
             # time spent waiting out a Redis outage does not count as waiting for rollouts
             if time.monotonic() - start - (self.redis.waited_s - outages) > timeout:
-                raise TimeoutError(f"no rollouts for {timeout:.0f} s (have {len(segments)} segments)")
-            need = self.cfg.segments_per_update - len(segments)
+                raise TimeoutError(f"no rollouts for {timeout:.0f} s (have {len(batches)} segments)")
+            need = self.cfg.segments_per_update - len(batches)
             pop = partial(self.queue.pop, current_version=self.version, max_items=need, timeout=1.0)
-            for b in self.redis(pop):
-                segments.append(Segment.from_arrays(b.arrays))
-                versions.append(b.version)
+            batches.extend(self.redis(pop))
+        # in worker order (each worker's in the order it pushed them), not in arrival order: with
+        # lock-step collection the update is then a function of the workers' seeds alone
+        batches.sort(key=lambda b: b.worker_id)
+        segments = [Segment.from_arrays(b.arrays) for b in batches]
+        versions = [b.version for b in batches]
         t0 = time.perf_counter()
         stats = self.learner.update(segments)
         dt = time.perf_counter() - t0

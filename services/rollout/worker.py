@@ -26,6 +26,7 @@ from structrl.checkpoint import load_task_checkpoint
 from structrl.envs.maniskill import ChunkedEnv, EnvSpec
 from structrl.rollout import SegmentCollector
 
+LOCKSTEP_POLL_S = 0.02  # how often a lock-step worker that has pushed its share looks for new weights
 ROLLOUT_IMAGES = ("zstd", "png", "raw")  # how a segment's frames travel through the rollout queue
 
 
@@ -45,11 +46,16 @@ class WorkerConfig:
     exploration: ExplorationSpec = field(default_factory=ExplorationSpec)
     segment_chunks: int = 32
     max_staleness: int = 1
+    # lock step (services.train, collection "lockstep"): this many `collect_one` calls with each
+    # weight version, then wait for the next one; None: collect without pause with the newest
+    segments_per_version: int | None = None
     torch_threads: int = 1
     metrics_port: int | None = 0  # None: no metrics endpoint; 0: a free port
 
     def __post_init__(self) -> None:
         rollout_image_codec(self.rollout_images)  # validates
+        if self.segments_per_version is not None and self.segments_per_version < 1:
+            raise ValueError(f"segments_per_version must be >= 1 or None, got {self.segments_per_version}")
 
 
 class RolloutWorker:
@@ -93,8 +99,10 @@ class RolloutWorker:
         return True
 
     def collect_one(self) -> dict:
-        """Collect and push one segment; returns its summary."""
-        self.sync_weights()
+        """Collect and push one segment (one per sub-env) with the newest weights, or in lock step
+        with the current version's; returns its summary."""
+        if self.cfg.segments_per_version is None:
+            self.sync_weights()
         t0 = time.perf_counter()
         segments = self.collector.collect_all(self.cfg.segment_chunks)  # one per sub-env
         dt = time.perf_counter() - t0
@@ -119,14 +127,23 @@ class RolloutWorker:
                 "segments": len(segments)}  # fmt: skip
 
     def run(self, max_segments: int | None = None) -> int:
-        """Collect until the run is no longer 'running' (or max_segments); returns segments pushed."""
-        pushed = 0
+        """Collect until the run is no longer 'running' (or max_segments); returns segments pushed.
+        In lock step each version gets `segments_per_version` segments, then the worker polls the
+        weight store until the learner publishes the next version (the one these segments make)."""
+        share = self.cfg.segments_per_version
+        pushed = with_version = 0
         while max_segments is None or pushed < max_segments:
             status = self.redis(lambda: self.registry.get(self.run_id)).get("status")
             if status not in ("created", "running"):
                 break
+            if share is not None and with_version >= share:
+                if not self.sync_weights():
+                    time.sleep(LOCKSTEP_POLL_S)
+                    continue
+                with_version = 0
             self.collect_one()
             pushed += 1
+            with_version += 1
         return pushed
 
     def ping(self) -> dict:

@@ -88,6 +88,45 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert len(source) == 2 and source[0]["commit"] == source[1]["commit"] == source_revision()["commit"]
 
 
+# what an update's record holds that is not a function of the data: timings and the queue
+# (workers of the next version may have pushed before the learner reads its depth)
+_RACY = {"update_seconds", "queue_depth"}
+
+
+def test_lockstep_collection_repeats_a_run_from_its_seed(tmp_path, sft_checkpoint, redis_url, ray_local):
+    # lock step: every update takes one segment from each worker, all collected with the current
+    # version, in worker order; two runs of one seed then make the same updates, weights and
+    # evaluations, and a run of another seed does not
+    def run(run_id: str, seed: int):
+        cfg = _cfg(sft_checkpoint, tmp_path, redis_url, run_id=run_id, seed=seed, collection="lockstep",
+                   max_iterations=3, eval_every=1, checkpoint_every=10, tensorboard=False)  # fmt: skip
+        train(cfg, log=lambda *_: None)
+        history = [json.loads(x) for x in (tmp_path / run_id / "history.jsonl").read_text().splitlines()]
+        evals = [json.loads(x) for x in (tmp_path / run_id / "evals.jsonl").read_text().splitlines()]
+        _, tensors, _ = WeightStore(connect(redis_url), run_id).load(3)
+        return [{k: v for k, v in h.items() if k not in _RACY} for h in history], evals, tensors
+
+    (h_a, e_a, w_a), (h_b, e_b, w_b), (h_c, _, w_c) = run("lock-a", 0), run("lock-b", 0), run("lock-c", 1)
+    assert [h["version"] for h in h_a] == [1, 2, 3]
+    assert all(h["staleness"] == 0 and h["stale_dropped"] == 0 for h in h_a + h_b)
+    assert h_a == h_b  # losses, KL, returns, env steps and successes, to the last bit
+    assert [e["version"] for e in e_a] == [0, 1, 2, 3] and e_a == e_b
+    assert w_a.keys() == w_b.keys() and all(torch.equal(w_a[k], w_b[k]) for k in w_a)
+    assert [h["episode_return"] for h in h_c] != [h["episode_return"] for h in h_a]
+    assert any(not torch.equal(w_a[k], w_c[k]) for k in w_a if k.startswith("model."))
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"collection": "sync"}, "collection must be one of ['async', 'lockstep'], got 'sync'"),
+    ({"collection": "lockstep", "segments_per_update": 3},
+     "needs segments_per_update (3) to be a multiple of workers (2)"),
+])  # fmt: skip
+def test_a_bad_collection_is_refused_by_name(tmp_path, sft_checkpoint, kw, message):
+    with pytest.raises(ValueError) as e:
+        _cfg(sft_checkpoint, tmp_path, None, **kw)
+    assert message in str(e.value)
+
+
 def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_checkpoint, redis_url, ray_local):
     trainer = Trainer(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="faults"), log=lambda *_: None)
     try:
