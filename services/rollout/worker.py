@@ -16,6 +16,8 @@ import dataclasses
 import time
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from services.metrics import RolloutMetrics, serve
 from services.process import init_process
 from services.store import ImageCodec, RolloutQueue, RunRegistry, WeightStore, connect
@@ -58,6 +60,15 @@ class WorkerConfig:
             raise ValueError(f"segments_per_version must be >= 1 or None, got {self.segments_per_version}")
 
 
+def restart_seed(seed: int, restarts: int) -> int:
+    """The seed stream of a worker's start number `restarts` + 1: `seed` itself at its first start,
+    then one drawn from (seed, restarts) by numpy's SeedSequence (63 bits), so that it meets no
+    other worker's first stream (`train` numbers those run_seed * 1000 + index)."""
+    if restarts == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, restarts]).generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
 class RolloutWorker:
     def __init__(self, cfg: WorkerConfig, *, redis_url: str, run_id: str, index: int, seed: int) -> None:
         init_process(torch_threads=cfg.torch_threads)  # the Ray actor's process starts here
@@ -79,7 +90,7 @@ class RolloutWorker:
         # duplicate data, so the restart count enters the seed
         restarts = self.redis(lambda: self.client.incr(run_key(run_id, "worker", index, "starts"))) - 1
         env = ChunkedEnv(self.agent.observe_in(cfg.env))
-        self.collector = SegmentCollector(self.agent, env, worker_seed=seed + 1000 * int(restarts))
+        self.collector = SegmentCollector(self.agent, env, worker_seed=restart_seed(seed, int(restarts)))
         self.metrics_port = None
         if cfg.metrics_port is not None:
             self.metrics_port = serve(self.metrics.registry, port=cfg.metrics_port)

@@ -14,6 +14,7 @@ import torch
 
 from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.provenance import source_revision
+from services.rollout.worker import restart_seed
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
 from services.train import TrainConfig, Trainer, train
@@ -156,6 +157,16 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         assert ray.get(trainer.run.workers[0].ping.remote())["version"] >= restarted_at
     finally:
         trainer.close()
+
+
+def test_a_restarted_worker_takes_a_seed_stream_no_other_worker_starts_with():
+    # train numbers workers' first streams run_seed * 1000 + index; a restart must not take
+    # another run's (seed + 1000 * restarts was seed 1's worker 0 for seed 0's restarted worker 0)
+    firsts = {s * 1000 + i for s in range(200) for i in range(8)}
+    restarted = [restart_seed(s * 1000 + i, r) for s in range(5) for i in range(2) for r in range(1, 4)]
+    assert restart_seed(1002, 0) == 1002
+    assert len(set(restarted)) == len(restarted) and not firsts & set(restarted)
+    assert all(0 <= x < 2**63 for x in restarted)
 
 
 def test_a_redis_outage_pauses_the_run_and_it_goes_on_when_redis_is_back(tmp_path, sft_checkpoint, ray_local):
