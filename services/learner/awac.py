@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import redis
+import torch
 
 from services.learner.scaffold import LearnerScaffold, ScaffoldedService
 from services.metrics import AWAC_GAUGES, AWACMetrics
@@ -113,6 +114,7 @@ class AWACService(ScaffoldedService):
         self._memory_read_at = -float("inf")
         # a task the checkpoint was not trained on fails here, before anything is written
         start = load_task_checkpoint(self.scaffold.start_checkpoint(cfg.checkpoint), cfg.task)
+        torch.manual_seed(cfg.seed)  # the fresh critic and heads start from the run's seed, as in PPO
         agent = t1_task_agent(start, awac_exploration(start, cfg.method, cfg.sigma))
         self.learner = AWACLearner(agent, cfg.awac, device=self.scaffold.device, seed=cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
