@@ -313,3 +313,29 @@ def test_a_bf16_critic_update_tracks_the_float32_reference_and_keeps_float32_sta
 def test_an_unknown_critic_precision_is_refused_by_name():
     with pytest.raises(ValueError, match="critic_precision"):
         AWACUpdateConfig(critic_precision="float16")
+
+
+@pytest.mark.parametrize("native", [False, True, None])
+def test_a_bf16_critic_on_a_cpu_without_bf16_instructions_is_warned_about(checkpoint, monkeypatch, caplog, native):
+    # emulated bf16 products made the critic's update 9x slower than float32 on an AVX2 CPU
+    monkeypatch.setattr("structrl.learners.awac.cpu_has_native_bf16", lambda: native)
+    with caplog.at_level("WARNING", logger="structrl.learners.awac"):
+        AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)),
+                    AWACUpdateConfig(critic_hidden=48, critic_precision="bfloat16"))  # fmt: skip
+        AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig(critic_hidden=48))
+    warned = [r.getMessage() for r in caplog.records if "bf16 instructions" in r.getMessage()]
+    assert len(warned) == (1 if native is False else 0)  # unknown (not Linux): no claim either way
+
+
+@pytest.mark.parametrize(("cpuinfo", "native"), [
+    ("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 avx512_vnni\n", True),  # Zen 4/5, Cooper Lake
+    ("processor\t: 0\nflags\t\t: fpu sse2 avx2 amx_bf16 amx_tile\n", True),  # Sapphire Rapids
+    ("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n", False),  # Zen 2
+    ("processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n", True),  # Arm Neoverse V1
+    ("processor\t: 0\nFeatures\t: fp asimd evtstrm crc32\n", False),  # Arm without BF16
+    ("no flags here\n", None),
+])  # fmt: skip
+def test_native_bf16_is_read_from_the_cpu_flags(cpuinfo, native):
+    from structrl.device import cpu_has_native_bf16
+
+    assert cpu_has_native_bf16(cpuinfo) is native

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Literal
@@ -42,6 +43,7 @@ from structrl.acting import model_input
 from structrl.agent import Agent, ExplorationSpec
 from structrl.algos.awac import AWACConfig, ChunkCritic, actor_loss, critic_losses, make_target, polyak_update, q_target
 from structrl.checkpoint import load_checkpoint
+from structrl.device import cpu_has_native_bf16
 from structrl.exploration import Sampled
 from structrl.models.base import Context, Observation
 from structrl.train_state import (
@@ -53,6 +55,8 @@ from structrl.train_state import (
     snapshot,
 )
 from structrl.transitions import PROMPT, PROMPT_LEN, image_field, unpack_prompts
+
+log = logging.getLogger(__name__)
 
 CriticPrecision = Literal["float32", "bfloat16"]
 CRITIC_PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # name -> autocast dtype
@@ -189,6 +193,9 @@ class AWACLearner:
             raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
         self.cfg = cfg
         self.device = torch.device(device)
+        if cfg.critic_precision == "bfloat16" and self.device.type == "cpu" and cpu_has_native_bf16() is False:
+            log.warning("critic_precision bfloat16 on a CPU without bf16 instructions (no avx512_bf16, amx_bf16 or "
+                        "bf16 flag): the products are emulated, several times slower than float32")  # fmt: skip
         self.agent = agent.to(self.device)
         model = agent.model
         self.critic = ChunkCritic(model.critic_dim, agent.stats.obs_dim, model.action_dim,
