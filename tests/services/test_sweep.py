@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.sweep import flag_args, load_spec, run_id, run_sweep
+from services.sweep import flag_args, load_spec, run_id, run_sweep, train_command
 
 
 def _write(tmp_path: Path, spec: dict) -> Path:
@@ -188,3 +188,23 @@ def test_two_arms_are_compared_over_seeds_and_over_paired_episodes(tmp_path):
             path.write_text(json.dumps({**json.loads(path.read_text()), "success_at_end": 0.5}))
     text = (spec.data_dir / "report.json").read_text() if report(spec) else ""
     assert "NaN" not in text and json.loads(text)["comparisons"][0]["welch"]["df"] is None
+
+
+EXPERIMENTS = sorted((Path(__file__).parents[2] / "experiments").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("spec", EXPERIMENTS, ids=lambda p: p.name)
+def test_every_committed_experiment_spec_parses_into_train_commands_the_cli_accepts(spec):
+    # the experiment's command (`structrl sweep --spec ...`) must not fail on its spec or on a flag
+    # that `structrl train` no longer has (parsed by the train CLI, stopped before any run starts)
+    import tyro
+
+    from services.cli import Flags
+    from services.train import TrainConfig
+
+    s = load_spec(spec)
+    for arm, seed in s.runs():
+        argv = train_command(s, arm, seed)
+        assert argv[3] == "train"
+        cfg = tyro.cli(Flags[TrainConfig], args=argv[4:])
+        assert cfg.seed == seed and cfg.method == arm.method
