@@ -14,6 +14,7 @@ import torch
 
 from services.learner.ppo import PPOLearnerConfig, PPOLearnerService
 from services.provenance import source_revision
+from services.rollout.worker import restart_seed
 from services.store import RolloutQueue, WeightStore, connect, local_redis_server
 from services.store.local_redis import free_port
 from services.train import TrainConfig, Trainer, train
@@ -88,6 +89,45 @@ def test_a_few_iterations_update_weights_and_resume(tmp_path, sft_checkpoint, re
     assert len(source) == 2 and source[0]["commit"] == source[1]["commit"] == source_revision()["commit"]
 
 
+# what an update's record holds that is not a function of the data: timings and the queue
+# (workers of the next version may have pushed before the learner reads its depth)
+_RACY = {"update_seconds", "queue_depth"}
+
+
+def test_lockstep_collection_repeats_a_run_from_its_seed(tmp_path, sft_checkpoint, redis_url, ray_local):
+    # lock step: every update takes one segment from each worker, all collected with the current
+    # version, in worker order; two runs of one seed then make the same updates, weights and
+    # evaluations, and a run of another seed does not
+    def run(run_id: str, seed: int):
+        cfg = _cfg(sft_checkpoint, tmp_path, redis_url, run_id=run_id, seed=seed, collection="lockstep",
+                   max_iterations=3, eval_every=1, checkpoint_every=10, tensorboard=False)  # fmt: skip
+        train(cfg, log=lambda *_: None)
+        history = [json.loads(x) for x in (tmp_path / run_id / "history.jsonl").read_text().splitlines()]
+        evals = [json.loads(x) for x in (tmp_path / run_id / "evals.jsonl").read_text().splitlines()]
+        _, tensors, _ = WeightStore(connect(redis_url), run_id).load(3)
+        return [{k: v for k, v in h.items() if k not in _RACY} for h in history], evals, tensors
+
+    (h_a, e_a, w_a), (h_b, e_b, w_b), (h_c, _, w_c) = run("lock-a", 0), run("lock-b", 0), run("lock-c", 1)
+    assert [h["version"] for h in h_a] == [1, 2, 3]
+    assert all(h["staleness"] == 0 and h["stale_dropped"] == 0 for h in h_a + h_b)
+    assert h_a == h_b  # losses, KL, returns, env steps and successes, to the last bit
+    assert [e["version"] for e in e_a] == [0, 1, 2, 3] and e_a == e_b
+    assert w_a.keys() == w_b.keys() and all(torch.equal(w_a[k], w_b[k]) for k in w_a)
+    assert [h["episode_return"] for h in h_c] != [h["episode_return"] for h in h_a]
+    assert any(not torch.equal(w_a[k], w_c[k]) for k in w_a if k.startswith("model."))
+
+
+@pytest.mark.parametrize(("kw", "message"), [
+    ({"collection": "sync"}, "collection must be one of ['async', 'lockstep'], got 'sync'"),
+    ({"collection": "lockstep", "segments_per_update": 3},
+     "needs segments_per_update (3) to be a multiple of workers (2)"),
+])  # fmt: skip
+def test_a_bad_collection_is_refused_by_name(tmp_path, sft_checkpoint, kw, message):
+    with pytest.raises(ValueError) as e:
+        _cfg(sft_checkpoint, tmp_path, None, **kw)
+    assert message in str(e.value)
+
+
 def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_checkpoint, redis_url, ray_local):
     trainer = Trainer(_cfg(sft_checkpoint, tmp_path, redis_url, run_id="faults"), log=lambda *_: None)
     try:
@@ -117,6 +157,16 @@ def test_a_dead_rollout_actor_is_restarted_and_training_goes_on(tmp_path, sft_ch
         assert ray.get(trainer.run.workers[0].ping.remote())["version"] >= restarted_at
     finally:
         trainer.close()
+
+
+def test_a_restarted_worker_takes_a_seed_stream_no_other_worker_starts_with():
+    # train numbers workers' first streams run_seed * 1000 + index; a restart must not take
+    # another run's (seed + 1000 * restarts was seed 1's worker 0 for seed 0's restarted worker 0)
+    firsts = {s * 1000 + i for s in range(200) for i in range(8)}
+    restarted = [restart_seed(s * 1000 + i, r) for s in range(5) for i in range(2) for r in range(1, 4)]
+    assert restart_seed(1002, 0) == 1002
+    assert len(set(restarted)) == len(restarted) and not firsts & set(restarted)
+    assert all(0 <= x < 2**63 for x in restarted)
 
 
 def test_a_redis_outage_pauses_the_run_and_it_goes_on_when_redis_is_back(tmp_path, sft_checkpoint, ray_local):
