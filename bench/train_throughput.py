@@ -21,7 +21,6 @@ publication until a worker acts with it, from the Redis weight-store timestamps)
 The system runs as `structrl train` does (segments of the task preset's 32 chunks, 24 segments
 per PPO update); `--segment-chunks 16 --segments-per-update 0` (2 segments per worker per update)
 makes the learner update ~10x as often (the learner-heavy setting; docs/RESULTS.md has both).
-`--collections async,lockstep` also runs each worker count in lock step (`--collection lockstep`).
 
 Usage: python bench/train_throughput.py --checkpoint runs/sft10/PushCube-v1/checkpoints/latest
 """
@@ -134,15 +133,14 @@ def bare_parallel(checkpoint: str, env_steps: int, segment_chunks: int, n: int =
             "steal_share": max(r["steal_share"] for r in rates)}  # fmt: skip
 
 
-def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, per_update: int | None,
-           collection: str = "async") -> dict:
+def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, per_update: int | None) -> dict:
     from services.train import TrainConfig, Trainer
 
     out_dir = tempfile.mkdtemp(prefix="structrl-bench-")  # a fresh run: no queue or versions of an earlier one
     cfg = TrainConfig(checkpoint=checkpoint, workers=workers, segment_chunks=segment_chunks,
                       segments_per_update=per_update or 2 * workers, max_iterations=iterations + 1, eval_every=10**6,
-                      checkpoint_every=10**6, out_dir=out_dir, run_id=f"bench-w{workers}-{collection}",
-                      collection=collection, tensorboard=False)  # fmt: skip
+                      checkpoint_every=10**6, out_dir=out_dir, run_id=f"bench-w{workers}",
+                      tensorboard=False)  # fmt: skip
     trainer = Trainer(cfg, log=lambda *_: None)
     try:
         trainer.start()
@@ -155,7 +153,7 @@ def system(checkpoint: str, workers: int, iterations: int, segment_chunks: int, 
         import ray
 
         state = ray.get(trainer.run.learner.state.remote())
-        return {"workers": workers, "collection": collection, **measured, "updates_per_s": round(iterations / wall, 3),
+        return {"workers": workers, **measured, "updates_per_s": round(iterations / wall, 3),
                 "update_seconds_mean": round(float(np.mean([s["update_seconds"] for s in stats])), 3),
                 "staleness_mean": round(float(np.mean([s["staleness"] for s in stats])), 3),
                 "stale_dropped_segments": stats[-1]["stale_dropped"] - first["stale_dropped"],
@@ -175,29 +173,17 @@ def main() -> None:
     # --segment-chunks 16 --segments-per-update 0: the learner-heavy setting (learner updates ~10x as often)
     ap.add_argument("--segment-chunks", type=int, default=32)
     ap.add_argument("--segments-per-update", type=int, default=24, help="0: 2 per worker")
-    # lockstep: the same system in lock step (`structrl train --collection lockstep`), after the
-    # async one at each worker count; its cost is the lost overlap of collection and learning
-    ap.add_argument("--collections", default="async", help="comma-separated: async, lockstep")
     args = ap.parse_args()
-    collections = args.collections.split(",")
     bare = bare_loop(args.checkpoint, 3000, args.segment_chunks)
     bare2 = bare_parallel(args.checkpoint, 3000, args.segment_chunks)
     out = {"bare": bare, "bare_x2": bare2,
            "machine_scaling_2_over_1": round(bare2["env_steps_per_s"] / bare["env_steps_per_s"], 3)}  # fmt: skip
     for w in (1, 2):
-        for c in collections:
-            key = f"system_{w}" if c == "async" else f"system_{w}_{c}"
-            out[key] = system(args.checkpoint, w, args.iterations, args.segment_chunks, args.segments_per_update, c)
+        out[f"system_{w}"] = system(args.checkpoint, w, args.iterations, args.segment_chunks, args.segments_per_update)
     # the bare loop again: a host whose speed drifts during the run shows as a gap between the two
     out["bare_after"] = bare_loop(args.checkpoint, 3000, args.segment_chunks)
     rate = lambda k: out[k]["env_steps_per_s"]  # noqa: E731
     cpu = lambda k: out[k]["cpu_ms_per_env_step"]  # noqa: E731
-    for w in (1, 2):
-        if "lockstep" in collections and "async" in collections:
-            out[f"lockstep_over_async_{w}"] = round(rate(f"system_{w}_lockstep") / rate(f"system_{w}"), 3)
-    if "async" not in collections:
-        print(json.dumps(out, indent=2))
-        return
     out["overhead_1_worker"] = round(1 - rate("system_1") / rate("bare"), 3)
     out["overhead_1_worker_vs_bare_after"] = round(1 - rate("system_1") / rate("bare_after"), 3)
     out["scaling_2_over_1"] = round(rate("system_2") / rate("system_1"), 3)
