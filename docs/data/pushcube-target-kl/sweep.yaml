@@ -1,6 +1,6 @@
 # Does StructRL's lead over Gaussian survive without PPO's KL early stop? With target_kl 0.05 (the
 # default: an update's epochs stop once the approx KL of a minibatch passes it) the five-way runs
-# were cut short in 43-55 % of Gaussian's updates and 2-9 % of StructRL's (history.jsonl's
+# were cut short in 45-57 % of Gaussian's actor updates and 2-10 % of StructRL's (history.jsonl's
 # early_stop): the KL of a mean shift along the chunk is smaller under AR(1) noise, so the same
 # threshold lets StructRL take more of its epochs. These arms are the five-way's structrl and
 # gaussian (experiments/pushcube-five-way.yaml: the same checkpoint, budget, lr, sigma, async
