@@ -11,4 +11,4 @@ heldout: {episodes: 50, seed: 300000}
 seeds: [0]
 grid:
   method: [structrl, gaussian]
-  sigma: [0.2, 0.1]
+  sigma: [0.2, 0.1, 0.3]  # 0.3 added later (its runs name their commit)
