@@ -62,17 +62,23 @@ class RobotSimProgress:
             return {"env_steps": self.steps, "episodes": self.episodes, "robot_successes": self.successes}
 
 
+def run_name(args) -> str:
+    """<method>-s<seed>, with -bf16 for a bfloat16 critic."""
+    return f"{args.method}-s{args.seed}" + ("-bf16" if args.critic_precision == "bfloat16" else "")
+
+
 def run(args) -> Path:
     from safetensors.torch import save_file
 
     from services.store import WeightStore, connect
 
-    name = f"{args.method}-s{args.seed}"
+    name = run_name(args)
     run_dir = Path(args.out).resolve() / name
     snaps = run_dir / "snapshots"
     snaps.mkdir(parents=True, exist_ok=True)
     _stack("up", run_dir, "--checkpoint", str(Path(args.checkpoint).resolve()), "--run", "robot",
            "--method", args.method, "--sigma", str(args.sigma), "--utd", str(args.utd), "--no-prometheus",
+           "--critic-precision", args.critic_precision,
            *(["--actor-lr", str(args.actor_lr)] if args.actor_lr is not None else []))  # fmt: skip
     state = json.loads((run_dir / "stack.json").read_text())
     url, redis_url = state["inference_url"], state["redis_url"]
@@ -142,6 +148,7 @@ def summarize(out: Path) -> None:
         print(json.dumps({
             "run": d.name, "initial": ev[0]["success_at_end"], "final": last["success_at_end"],
             "best": max(p["success_at_end"] for p in ev), "wall_s": last["wall_s"], "env_steps": last["env_steps"],
+            "version": last["version"],
             "robot_episodes": last["episodes"],
             "robot_success_rate": last["robot_successes"] / max(1, last["episodes"]),
             **{f"{k}_to_{th}": _first(ev, th, k) for th in (0.5, 0.8) for k in ("wall_s", "env_steps")},
@@ -162,9 +169,10 @@ def plot(out: Path, png: Path) -> None:
         ev = [p for p in data["curve"] if "success_at_end" in p]
         if ev:
             method, seed = data["config"]["method"], data["config"]["seed"]
-            ax.plot([p["wall_s"] / 60 for p in ev], [p["success_at_end"] for p in ev], marker="o",
+            bf16 = data["config"].get("critic_precision") == "bfloat16"
+            ax.plot([p["wall_s"] / 60 for p in ev], [p["success_at_end"] for p in ev], marker="s" if bf16 else "o",
                     color=colours.get(method), linestyle=("-", "--", ":")[seed % 3],
-                    label=f"{method} s{seed}")  # fmt: skip
+                    label=f"{method} s{seed}" + (" (bf16 critic)" if bf16 else ""))  # fmt: skip
     ax.set(xlabel="wall-clock minutes", ylabel="success at end (deterministic, T = 1)", ylim=(-0.02, 1.02))
     ax.grid(alpha=0.3)
     ax.legend()
@@ -183,6 +191,8 @@ def main() -> None:
     ap.add_argument("--intervention-rate", type=float, default=0.1)
     ap.add_argument("--utd", type=float, default=1.0)
     ap.add_argument("--actor-lr", type=float, default=None, help="default: the learner's")
+    ap.add_argument("--critic-precision", choices=["float32", "bfloat16"], default="float32",
+                    help="the learner's critic products (structrl awac --critic-precision)")
     ap.add_argument("--eval-episodes", type=int, default=20)
     ap.add_argument("--eval-seed", type=int, default=100_000)
     ap.add_argument("--out", default="runs/awac_learning")
@@ -197,7 +207,7 @@ def main() -> None:
         return
     if not args.checkpoint:
         ap.error("--checkpoint is required")
-    run_dir = Path(args.out).resolve() / f"{args.method}-s{args.seed}"
+    run_dir = Path(args.out).resolve() / run_name(args)
     if not args.evaluate_only:
         run_dir = run(args)
     evaluate_snapshots(run_dir, args.checkpoint, args.method, args.sigma, args.eval_episodes, args.eval_seed)

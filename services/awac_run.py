@@ -56,8 +56,9 @@ class AWACOptions:
     critic_lr: float = AWACUpdateConfig.critic_lr
     # a frozen VLA's pooled features of drawn transitions kept in the learner's memory (0: none)
     feature_cache_bytes: int = AWACUpdateConfig.feature_cache_bytes
-    # the critic's matrix products in bfloat16 (weights, losses and the actor stay float32): about
-    # 1.8x the critic updates/s on a CPU with AVX512-BF16 (docs/RESULTS.md, "Replay")
+    # the critic's matrix products in bfloat16 (weights, losses and the actor stay float32): 1.86x
+    # the critic updates/s on an AMD Zen 5, 0.74x on an Intel Xeon without AMX, where the learner
+    # warns (docs/RESULTS.md, "Replay")
     critic_precision: CriticPrecision = AWACUpdateConfig.critic_precision
     gamma: float = AWACConfig.gamma
     device: str = AWACLearnerConfig.device

@@ -1,15 +1,11 @@
-"""Where a process puts its tensors: "auto" is the GPU when torch sees one, else the CPU; and
-whether this CPU does bf16 arithmetic in hardware."""
+"""Where a process puts its tensors: "auto" is the GPU when torch sees one, else the CPU; and how
+fast this CPU's bf16 matrix products run against float32's."""
 
 from __future__ import annotations
 
-import platform
-from pathlib import Path
+import time
 
 import torch
-
-# /proc/cpuinfo flags of bf16 arithmetic: x86's AVX512-BF16 and AMX-BF16, Arm's BF16 extension
-NATIVE_BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
 
 
 def resolve_device(name: str | torch.device = "auto") -> torch.device:
@@ -19,21 +15,30 @@ def resolve_device(name: str | torch.device = "auto") -> torch.device:
     return torch.device(name)
 
 
-def cpu_has_native_bf16(cpuinfo: str | None = None) -> bool | None:
-    """Whether the CPU multiplies bf16 in hardware (a flag of NATIVE_BF16_FLAGS in /proc/cpuinfo,
-    or `cpuinfo`'s text); None where that cannot be read (not Linux). Without it oneDNN emulates
-    bf16 products in float32 and casts, which is slower than float32 itself (the AWAC critic's
-    update: 3.2 against 29 updates/s on an AVX2 EPYC, docs/RESULTS.md, "Replay")."""
-    if cpuinfo is None:
-        path = Path("/proc/cpuinfo")
-        if platform.system() != "Linux" or not path.exists():
-            return None
-        cpuinfo = path.read_text()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() in ("flags", "Features"):  # x86, Arm
-            return bool(NATIVE_BF16_FLAGS & set(value.split()))
-    return None
+def bf16_matmul_speedup(m: int, k: int, n: int, *, repeats: int = 5) -> float:
+    """float32's time over bf16's for an [m, k] x [k, n] product on this CPU at the current torch
+    thread count (the best of `repeats` after one warm-up each): > 1 where bf16 is faster.
+
+    The CPU's flags do not settle it. Without bf16 instructions oneDNN emulates the products (the
+    AWAC critic's update at 0.12x float32's on an AVX2 EPYC); with avx512_bf16 they ran at 5x
+    float32's speed on an AMD Zen 5 core and at 0.65x on an Intel Xeon core without AMX, where
+    oneDNN's bf16 kernel is slower than MKL's float32 one (docs/RESULTS.md, "Replay"). Costs a
+    few milliseconds at the AWAC critic's widths."""
+    if min(m, k, n, repeats) < 1:
+        raise ValueError(f"need m, k, n, repeats >= 1, got {m}, {k}, {n}, {repeats}")
+    gen = torch.Generator().manual_seed(0)
+    a, b = torch.randn(m, k, generator=gen), torch.randn(k, n, generator=gen)
+
+    def best(x: torch.Tensor, y: torch.Tensor) -> float:
+        torch.mm(x, y)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            torch.mm(x, y)
+            times.append(time.perf_counter() - t0)
+        return min(times)
+
+    return best(a, b) / best(a.bfloat16(), b.bfloat16())
 
 
-__all__ = ["cpu_has_native_bf16", "resolve_device"]
+__all__ = ["bf16_matmul_speedup", "resolve_device"]

@@ -315,27 +315,32 @@ def test_an_unknown_critic_precision_is_refused_by_name():
         AWACUpdateConfig(critic_precision="float16")
 
 
-@pytest.mark.parametrize("native", [False, True, None])
-def test_a_bf16_critic_on_a_cpu_without_bf16_instructions_is_warned_about(checkpoint, monkeypatch, caplog, native):
-    # emulated bf16 products made the critic's update 9x slower than float32 on an AVX2 CPU
-    monkeypatch.setattr("structrl.learners.awac.cpu_has_native_bf16", lambda: native)
+@pytest.mark.parametrize("speedup", [0.12, 0.65, 1.8])
+def test_a_bf16_critic_is_warned_about_where_bf16_products_are_measured_slower(checkpoint, monkeypatch, caplog,
+                                                                             speedup):  # fmt: skip
+    # emulated bf16 (AVX2) made the critic's update 8x slower than float32, and on an Intel Xeon
+    # with avx512_bf16 but no AMX oneDNN's bf16 products still ran at 0.65x MKL's float32
+    shapes = []
+    monkeypatch.setattr("structrl.learners.awac.bf16_matmul_speedup", lambda *shape: shapes.append(shape) or speedup)
     with caplog.at_level("WARNING", logger="structrl.learners.awac"):
         AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)),
                     AWACUpdateConfig(critic_hidden=48, critic_precision="bfloat16"))  # fmt: skip
         AWACLearner(t1_agent(checkpoint, ExplorationSpec("structrl", 0.1)), AWACUpdateConfig(critic_hidden=48))
-    warned = [r.getMessage() for r in caplog.records if "bf16 instructions" in r.getMessage()]
-    assert len(warned) == (1 if native is False else 0)  # unknown (not Linux): no claim either way
+    assert shapes == [(256, 48 + 128, 2 * 48)]  # measured once, for the bf16 learner, at its Q heads' shape
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING" and "bf16 product" in r.getMessage()]
+    assert len(warned) == (1 if speedup < 1 else 0)
+    if warned:
+        assert f"{speedup:.2f}x" in warned[0]
 
 
-@pytest.mark.parametrize(("cpuinfo", "native"), [
-    ("processor\t: 0\nflags\t\t: fpu sse2 avx2 avx512f avx512_bf16 avx512_vnni\n", True),  # Zen 4/5, Cooper Lake
-    ("processor\t: 0\nflags\t\t: fpu sse2 avx2 amx_bf16 amx_tile\n", True),  # Sapphire Rapids
-    ("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma\n", False),  # Zen 2
-    ("processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n", True),  # Arm Neoverse V1
-    ("processor\t: 0\nFeatures\t: fp asimd evtstrm crc32\n", False),  # Arm without BF16
-    ("no flags here\n", None),
-])  # fmt: skip
-def test_native_bf16_is_read_from_the_cpu_flags(cpuinfo, native):
-    from structrl.device import cpu_has_native_bf16
+def test_the_bf16_speedup_is_a_ratio_of_two_real_products(monkeypatch):
+    from structrl import device
 
-    assert cpu_has_native_bf16(cpuinfo) is native
+    calls = []
+    real_mm = torch.mm
+    monkeypatch.setattr(device.torch, "mm", lambda x, y: calls.append(x.dtype) or real_mm(x, y))
+    ratio = device.bf16_matmul_speedup(64, 32, 16, repeats=3)
+    assert np.isfinite(ratio) and ratio > 0
+    assert calls == [torch.float32] * 4 + [torch.bfloat16] * 4  # a warm-up and 3 timed, each dtype
+    with pytest.raises(ValueError, match="repeats"):
+        device.bf16_matmul_speedup(64, 32, 16, repeats=0)

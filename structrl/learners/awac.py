@@ -43,7 +43,7 @@ from structrl.acting import model_input
 from structrl.agent import Agent, ExplorationSpec
 from structrl.algos.awac import AWACConfig, ChunkCritic, actor_loss, critic_losses, make_target, polyak_update, q_target
 from structrl.checkpoint import load_checkpoint
-from structrl.device import cpu_has_native_bf16
+from structrl.device import bf16_matmul_speedup
 from structrl.exploration import Sampled
 from structrl.models.base import Context, Observation
 from structrl.train_state import (
@@ -193,14 +193,13 @@ class AWACLearner:
             raise ValueError(f"AWAC decodes with T = 1 from the stored x1, got T = {agent.policy.denoise_steps}")
         self.cfg = cfg
         self.device = torch.device(device)
-        if cfg.critic_precision == "bfloat16" and self.device.type == "cpu" and cpu_has_native_bf16() is False:
-            log.warning("critic_precision bfloat16 on a CPU without bf16 instructions (no avx512_bf16, amx_bf16 or "
-                        "bf16 flag): the products are emulated, several times slower than float32")  # fmt: skip
         self.agent = agent.to(self.device)
         model = agent.model
         self.critic = ChunkCritic(model.critic_dim, agent.stats.obs_dim, model.action_dim,
                                   hidden=cfg.critic_hidden).to(self.device)  # fmt: skip
         self.target = make_target(self.critic)
+        if cfg.critic_precision == "bfloat16" and self.device.type == "cpu":
+            self._check_cpu_bf16()
         # the trainable parameters only: a VLA's frozen VLM is none of them
         trainable = [p for p in agent.model.parameters() if p.requires_grad]
         actor_params = trainable + list(agent.scheme.parameters())
@@ -212,6 +211,19 @@ class AWACLearner:
         self.actor_updates = 0
         cacheable = bool(self.cameras) and model.context_frozen and cfg.feature_cache_bytes > 0
         self.feature_cache = FeatureCache(cfg.feature_cache_bytes, model.critic_dim) if cacheable else None
+
+    def _check_cpu_bf16(self) -> None:
+        """Measure a bf16 product of the critic's shape against float32 (a few ms) and warn where
+        bf16 is not faster: the CPU flags do not tell (`bf16_matmul_speedup`)."""
+        first = self.critic.q_heads[0][0]
+        shape = (256, first.in_features, 2 * first.out_features)  # a minibatch through both Q heads' first layer
+        speedup = bf16_matmul_speedup(*shape)
+        where = f"[{shape[0]}, {shape[1]}] x [{shape[1]}, {shape[2]}]"
+        if speedup < 1.0:
+            log.warning(f"critic_precision bfloat16: a bf16 product ran at {speedup:.2f}x float32's speed on this CPU "
+                        f"({where}, measured now), so the critic's update will be slower than in float32")  # fmt: skip
+        else:
+            log.info(f"critic_precision bfloat16: bf16 products at {speedup:.2f}x float32's speed here ({where})")
 
     # -- batches ----------------------------------------------------------------------------
     def _tensors(self, batch: dict[str, np.ndarray]) -> dict:
