@@ -18,7 +18,7 @@ from structrl.envs.instructions import TASK_INSTRUCTIONS
 from structrl.learners.ppo import PPOConfig, PPOLearner
 from structrl.models import build_model
 from structrl.models.base import Observation
-from structrl.segment import Segment
+from structrl.segment import Segment, SegmentBatch
 
 STATE_DIM, SIZE, CAMERAS = 9, 64, ("base", "hand")
 CHUNKS, SEGMENTS = 4, 3
@@ -143,3 +143,35 @@ def test_prefix_bytes_per_row_are_the_bytes_of_the_encoded_prefix(checkpoints, f
     cache[torch.tensor([2, 0, 1])] = prefix  # row i of the prefix into row [2, 0, 1][i]
     for got, want in zip(cache[torch.tensor([2, 0, 1])]._tensors(), prefix._tensors(), strict=True):
         assert torch.equal(got, want)
+
+
+@pytest.mark.parametrize("recompute", [True, False])
+@pytest.mark.parametrize("cache_bytes", [4 << 30, 0])
+def test_recomputed_advantages_read_the_value_head_as_each_epoch_starts(checkpoints, monkeypatch, recompute,
+                                                                      cache_bytes):  # fmt: skip
+    import structrl.learners.ppo as ppo_module
+
+    learner, _ = _learner(checkpoints["pi0"], recompute_advantages=recompute, prefix_cache_bytes=cache_bytes)
+    segments = _segments(learner.agent, seed=0)
+    batch = SegmentBatch.stack(segments)
+    n, t1 = SEGMENTS, CHUNKS + 1
+    every = torch.arange(n * t1)
+    truncated = batch.truncated.flatten().nonzero().flatten()
+    calls, real_gae = [], ppo_module.gae
+
+    def recording(rewards, values, dones, **kw):
+        # the reference: every observation through a whole encode, with the value head as it is now
+        want = learner._values(batch.observation(every // t1, every % t1)).view(n, t1).cpu()
+        want_final = learner._values(batch.final_observation(truncated)).cpu()
+        calls.append((values.clone(), want, kw["bootstrap"].flatten()[truncated], want_final))
+        return real_gae(rewards, values, dones, **kw)
+
+    monkeypatch.setattr(ppo_module, "gae", recording)
+    stats = learner.update(segments)
+    assert stats["prefix_cached"] == float(cache_bytes > 0)
+    assert len(calls) == (learner.config.epochs if recompute else 1)
+    for got, want, got_final, want_final in calls:
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(got_final, want_final, rtol=1e-5, atol=1e-5)
+    if recompute:
+        assert not torch.allclose(calls[0][0], calls[-1][0])  # the head moved between the epochs

@@ -66,6 +66,11 @@ class PPOConfig:
     noise_lr: float = 1e-4
     max_grad_norm: float = 1.0
     critic_warmup_updates: int = 2  # the first updates fit only the fresh value head
+    # GAE again at the start of every epoch after the first, with the value head as the previous
+    # epochs left it (Andrychowicz et al. 2021, "What matters in on-policy RL", recommend it):
+    # each pass bootstraps from a critic one epoch newer. The returns' moments, the old values of
+    # the value clip and the reported advantage and return means stay the first pass's
+    recompute_advantages: bool = False
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
     use_regularizer: bool = True
@@ -173,15 +178,9 @@ class PPOLearner:
         values = values.view(n, t1).cpu()
         # only a truncated episode bootstraps from its final observation (gae)
         truncated = batch.truncated.flatten().nonzero().flatten()
-        final_values = torch.zeros(n * t_len)
-        final_values[truncated] = self._values(batch.final_observation(truncated)).cpu()
         encoded = n * t1 + len(truncated)  # observation rows through the prefix in this update
-        final_values = final_values.view(n, t_len)
         rewards = batch.reward
-        adv, ret = gae(
-            rewards, values, batch.done, gamma=cfg.gamma, lam=cfg.lam, truncated=batch.truncated,
-            bootstrap=final_values,
-        )  # fmt: skip
+        adv, ret = self._gae(batch, values, truncated)
         if cfg.normalize_returns:
             self.returns.update(ret)
         shift, scale = self._scale()  # the critic's targets and old values in its own units
@@ -194,7 +193,13 @@ class PPOLearner:
         sums: dict[str, float] = {}
         count = 0
         stop = False
-        for _ in range(cfg.epochs):
+        for epoch in range(cfg.epochs):
+            if epoch > 0 and cfg.recompute_advantages:
+                fresh, rows_encoded = self._current_values(batch, cache)
+                encoded += rows_encoded + len(truncated)
+                fresh_adv, fresh_ret = self._gae(batch, fresh, truncated)
+                flat_adv = fresh_adv.flatten().to(self.device)
+                flat_ret = ((fresh_ret.flatten() - shift) / scale).to(self.device)
             perm = torch.randperm(total, generator=self.generator)
             for start in range(0, total, cfg.minibatch):
                 rows = perm[start : start + cfg.minibatch]  # chunk n*T + t: segment n, chunk start t
@@ -241,6 +246,38 @@ class PPOLearner:
         stats.update(chunk_noise_stats(sampled.action.numpy(), sampled.clean.numpy(),
                                        {g: list(groups.indices(g)) for g in ("pos", "rot", "grip")}))  # fmt: skip
         return stats
+
+    def _gae(
+        self, batch: SegmentBatch, values: torch.Tensor, truncated: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(advantages, returns) [N, T] on the CPU from V [N, T + 1] in return units; the final
+        observations of the `truncated` chunk rows are valued with the current head."""
+        n, t_len = batch.reward.shape
+        final_values = torch.zeros(n * t_len)
+        final_values[truncated] = self._values(batch.final_observation(truncated)).cpu()
+        cfg = self.config
+        return gae(batch.reward, values, batch.done, gamma=cfg.gamma, lam=cfg.lam, truncated=batch.truncated,
+                   bootstrap=final_values.view(n, t_len))  # fmt: skip
+
+    def _current_values(self, batch: SegmentBatch, cache: Any) -> tuple[torch.Tensor, int]:
+        """(V [N, T + 1] of the segments' observations with the value head as it is now, on the
+        CPU; the observation rows encoded for it): from the prefix cache where the update keeps
+        one (its chunk rows; the observation after each segment is encoded), else every row."""
+        n, t1, _ = batch.obs.shape
+        t_len = t1 - 1
+        if cache is None:
+            every = torch.arange(n * t1)
+            return self._values(batch.observation(every // t1, every % t1)).view(n, t1).cpu(), n * t1
+        model, step = self.agent.model, self.config.value_batch
+        shift, scale = self._scale()
+        parts = []
+        with torch.no_grad():
+            for start in range(0, n * t_len, step):
+                rows = torch.arange(start, min(start + step, n * t_len), device=self.device)
+                parts.append(self.agent.value(model.pooled(model.finish_context(cache[rows]))))
+        chunk_rows = (torch.cat(parts) * scale + shift).view(n, t_len).cpu()
+        after = self._values(batch.observation(torch.arange(n), torch.full((n,), t_len))).view(n, 1).cpu()
+        return torch.cat([chunk_rows, after], dim=1), n
 
     def sigma_by_group(self, sampled: Sampled) -> dict[str, float]:
         """Mean rollout noise scale per action group (what the structured head chose)."""
