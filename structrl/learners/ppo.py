@@ -69,7 +69,8 @@ class PPOConfig:
     # GAE again at the start of every epoch after the first, with the value head as the previous
     # epochs left it (Andrychowicz et al. 2021, "What matters in on-policy RL", recommend it):
     # each pass bootstraps from a critic one epoch newer. The returns' moments, the old values of
-    # the value clip and the reported advantage and return means stay the first pass's
+    # the value clip and the reported advantage and return means stay the first pass's. Off by
+    # default: on the main job's seed 4 it ended 4 points lower (docs/RESULTS.md, "The main job")
     recompute_advantages: bool = False
     target_kl: float | None = 0.05  # stop an update's epochs early past this approx KL
     regularizer: RegularizerWeights = field(default_factory=RegularizerWeights)
