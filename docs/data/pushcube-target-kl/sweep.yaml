@@ -4,7 +4,8 @@
 # early_stop): the KL of a mean shift along the chunk is smaller under AR(1) noise, so the same
 # threshold lets StructRL take more of its epochs. These arms are the five-way's structrl and
 # gaussian (experiments/pushcube-five-way.yaml: the same checkpoint, budget, lr, sigma, async
-# collection, held-out seeds) with the early stop off; PPO's ratio clip stays. Run seed by seed.
+# collection, held-out seeds) with the early stop off; PPO's ratio clip stays. Run seed by seed;
+# seeds 3-4 were added after 0-2 had run (the five-way's structrl and gaussian have five).
 #   structrl sweep --spec experiments/pushcube-target-kl.yaml
 name: pushcube-target-kl
 checkpoint: docs/data/checkpoints/sft10z-PushCube-v1-seed0
@@ -12,7 +13,7 @@ train: {total_env_steps: 200000, eval_every: 5, eval_episodes: 20, tensorboard: 
         ppo.target_kl: null}
 heldout: {episodes: 50, seed: 300000}
 arms:
-  - {method: gaussian, sigma: 0.2, label: gaussian, seeds: [0, 1, 2]}
-  - {method: structrl, sigma: 0.2, label: structrl, seeds: [0, 1, 2]}
+  - {method: gaussian, sigma: 0.2, label: gaussian, seeds: [0, 1, 2, 3, 4]}
+  - {method: structrl, sigma: 0.2, label: structrl, seeds: [0, 1, 2, 3, 4]}
 compare:
   - [structrl, gaussian]
